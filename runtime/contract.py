@@ -1,0 +1,344 @@
+"""The observation/action contract: the ONE code path from twin to robot.
+
+The policy's input window is built here and nowhere else.  The training
+environment (``sim_bridge``) and the deployed runtime (``runtime.loop``) both call
+:func:`build_step_features` and push the result into an :class:`ObservationWindow`;
+neither builds features its own way.  ``swarm-export`` writes
+:meth:`Contract.to_dict` and :meth:`Contract.fingerprint` into the ONNX model, and
+the runtime refuses a model whose contract differs from :data:`CONTRACT_V1`.
+
+Contract v1 (the thesis' layout, 4 steps x 33 features, oldest step first):
+
+======  =========  =============================================================
+offset  features   meaning
+======  =========  =============================================================
+0       8          own readings, sensors ps0..ps7 (see ``sensor_angles_rad``)
+8       8          neighbour 1 (nearest fresh neighbour): its 8 readings
+16      1          neighbour 1: centre distance, ``min(d, distance_scale_m)/distance_scale_m``
+17      1          neighbour 1: bearing in my body frame, ``wrap(atan2 - yaw)/pi`` in [-1, 1)
+18      10         neighbour 2 (second nearest), same layout as neighbour 1
+28      5          previous action (the action taken at the tick before), one-hot
+======  =========  =============================================================
+
+Readings.  A sensor sees a distance ``d`` measured from the body surface along its
+ray.  ``d`` is first quantised to ``reading_quantum_m`` (1 cm: what MAVLink's
+DISTANCE_SENSOR carries, so training sees what the robot will see).  Then
+``reading = 0`` when nothing is within ``[range_min_m, range_max_m]`` (``d`` is
+``inf``/``nan`` or beyond the maximum) and ``1 - (d - range_min_m) / (range_max_m -
+range_min_m)`` otherwise, so 1 is the closest.  A distance below the minimum range
+(touching) reads 1.
+
+Neighbours.  A neighbour message carries the sender's pose and readings and has an
+age (seconds since it was sent, as known by the receiver).  A message is *fresh*
+when ``0 <= age_s <= max_message_age_s``.  The two nearest fresh neighbours, by
+centre distance computed from my current pose and their reported pose, fill the
+two neighbour blocks, nearest first.  Poses are quantised to float32 (what every
+link carries) before any geometry.
+
+Absent neighbour (fewer than two fresh neighbours): its block is readings 0,
+distance 1 (as far as the scale can express) and bearing 0 -- the encoding of a
+neighbour at or beyond ``distance_scale_m``, so "nobody near" and "nobody at all"
+look alike to the policy.
+
+Window.  :class:`ObservationWindow` keeps the last ``history_k`` step blocks,
+oldest first, each block built from one tick.  At episode start the window is
+padded by repeating the first block (whose previous action is "stop").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from runtime.errors import ContractError
+
+__all__ = [
+    "Action",
+    "Contract",
+    "CONTRACT_V1",
+    "ObservationWindow",
+    "build_step_features",
+    "readings_from_distances",
+    "contract_diff",
+]
+
+
+class Action:
+    """Action indices of contract v1 (Table 6.1 of the thesis)."""
+
+    STOP = 0
+    FORWARD = 1
+    BACKWARD = 2
+    ROTATE_CCW = 3
+    ROTATE_CW = 4
+
+
+@dataclass(frozen=True)
+class Contract:
+    """Every field that decides what the policy sees and what its outputs mean.
+
+    Two contracts with equal fingerprints produce bit-identical windows for the
+    same inputs.  Units are in the field names.
+    """
+
+    version: str = "swarm-contract/1"
+    history_k: int = 4
+    n_sensors: int = 8
+    n_neighbours: int = 2
+    n_actions: int = 5
+    tau_s: float = 0.2
+    # e-puck IR sensor directions ps0..ps7, counter-clockwise from the heading
+    # (body x forward, y left).  ps0 is front-right, numbering runs clockwise.
+    sensor_angles_rad: tuple[float, ...] = (
+        -0.2967, -0.8029, -1.5708, -2.6180, 2.6180, 1.5708, 0.8029, 0.2967,
+    )
+    body_diameter_m: float = 0.070
+    wheel_diameter_m: float = 0.041
+    axle_length_m: float = 0.053
+    range_min_m: float = 0.01
+    range_max_m: float = 0.50
+    reading_quantum_m: float = 0.01
+    distance_scale_m: float = 2.0
+    max_message_age_s: float = 0.6
+    absent_neighbour_distance: float = 1.0
+    absent_neighbour_bearing: float = 0.0
+    # action index -> (linear velocity m/s, angular velocity rad/s, ccw positive)
+    action_table: tuple[tuple[float, float], ...] = (
+        (0.0, 0.0),
+        (0.040, 0.0),
+        (-0.040, 0.0),
+        (0.0, 1.0),
+        (0.0, -1.0),
+    )
+    action_names: tuple[str, ...] = (
+        "stop", "forward 40 mm/s", "backward 40 mm/s", "rotate ccw 1 rad/s", "rotate cw 1 rad/s",
+    )
+
+    def __post_init__(self) -> None:
+        if len(self.sensor_angles_rad) != self.n_sensors:
+            raise ContractError(
+                f"sensor_angles_rad has {len(self.sensor_angles_rad)} angles; n_sensors is {self.n_sensors}"
+            )
+        if len(self.action_table) != self.n_actions or len(self.action_names) != self.n_actions:
+            raise ContractError(f"action_table and action_names must both have n_actions={self.n_actions} rows")
+        if not 0 < self.range_min_m < self.range_max_m:
+            raise ContractError("need 0 < range_min_m < range_max_m")
+
+    # ---- layout ---------------------------------------------------------------------------
+    @property
+    def neighbour_block(self) -> int:
+        """Features per neighbour: its readings, distance, bearing."""
+        return self.n_sensors + 2
+
+    @property
+    def features_per_step(self) -> int:
+        return self.n_sensors + self.n_neighbours * self.neighbour_block + self.n_actions
+
+    @property
+    def window_shape(self) -> tuple[int, int]:
+        return (self.history_k, self.features_per_step)
+
+    def feature_slices(self) -> dict[str, slice]:
+        """Named slices into one step block, in layout order."""
+        out: dict[str, slice] = {"own_readings": slice(0, self.n_sensors)}
+        start = self.n_sensors
+        for j in range(self.n_neighbours):
+            out[f"neighbour{j + 1}_readings"] = slice(start, start + self.n_sensors)
+            out[f"neighbour{j + 1}_distance"] = slice(start + self.n_sensors, start + self.n_sensors + 1)
+            out[f"neighbour{j + 1}_bearing"] = slice(start + self.n_sensors + 1, start + self.n_sensors + 2)
+            start += self.neighbour_block
+        out["previous_action"] = slice(start, start + self.n_actions)
+        return out
+
+    # ---- identity -------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Every field plus the derived layout, JSON-ready."""
+        data = dataclasses.asdict(self)
+        data["features_per_step"] = self.features_per_step
+        data["feature_layout"] = {k: [s.start, s.stop] for k, s in self.feature_slices().items()}
+        return data
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    def fingerprint(self) -> str:
+        """sha256 (first 16 hex digits) over every field, canonical JSON."""
+        return hashlib.sha256(self.to_json().encode()).hexdigest()[:16]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Contract":
+        """Rebuild a contract from :meth:`to_dict` output (derived keys ignored)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        kwargs: dict[str, Any] = {}
+        for key, value in data.items():
+            if key not in names:
+                continue
+            kwargs[key] = _tuplify(value)
+        return cls(**kwargs)
+
+    def wheel_speeds_mps(self, action: int) -> tuple[float, float]:
+        """(left, right) wheel surface speeds in m/s for an action."""
+        v, w = self.action_table[action]
+        half_axle = self.axle_length_m / 2.0
+        return v - w * half_axle, v + w * half_axle
+
+
+def _tuplify(value: Any) -> Any:
+    if isinstance(value, list):
+        return tuple(_tuplify(v) for v in value)
+    return value
+
+
+CONTRACT_V1 = Contract()
+
+
+def contract_diff(mine: dict[str, Any], theirs: dict[str, Any]) -> list[str]:
+    """Names of the fields on which two contract dicts differ (sorted)."""
+    keys = set(mine) | set(theirs)
+    return sorted(k for k in keys if _tuplify(mine.get(k)) != _tuplify(theirs.get(k)))
+
+
+# ---- features ---------------------------------------------------------------------------------
+def readings_from_distances(distances_m: np.ndarray, contract: Contract = CONTRACT_V1) -> np.ndarray:
+    """Normalised readings in [0, 1] from ray distances (any shape; inf/nan = nothing seen)."""
+    d = np.asarray(distances_m, dtype=np.float64)
+    quantised = np.round(d / contract.reading_quantum_m) * contract.reading_quantum_m
+    span = contract.range_max_m - contract.range_min_m
+    with np.errstate(invalid="ignore"):
+        reading = 1.0 - (np.maximum(quantised, contract.range_min_m) - contract.range_min_m) / span
+        seen = np.isfinite(quantised) & (quantised <= contract.range_max_m + 1e-9)
+    return np.where(seen, reading, 0.0).astype(np.float32)
+
+
+def _wrap_pi(angle: np.ndarray) -> np.ndarray:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def build_step_features(
+    own_readings: np.ndarray,
+    own_pose: np.ndarray,
+    neighbour_poses: np.ndarray,
+    neighbour_readings: np.ndarray,
+    neighbour_ages_s: np.ndarray,
+    previous_actions: np.ndarray,
+    contract: Contract = CONTRACT_V1,
+) -> np.ndarray:
+    """One step block per robot, batched over robots.
+
+    Shapes (n robots, m candidate neighbour messages per robot; m may be 0)::
+
+        own_readings       [n, 8]     normalised readings (readings_from_distances)
+        own_pose           [n, 3]     x_m, y_m, yaw_rad in the shared world frame
+        neighbour_poses    [n, m, 3]  each message's sender pose
+        neighbour_readings [n, m, 8]  each message's normalised readings
+        neighbour_ages_s   [n, m]     age of each message; nan (or > limit) = no message
+        previous_actions   [n]        action index taken at the previous tick
+        -> features        [n, 33]    float32
+
+    A deployed robot calls this with n = 1 and one row per neighbour it has heard.
+    """
+    c = contract
+    own_readings = np.asarray(own_readings, dtype=np.float32)
+    own_pose = np.asarray(own_pose, dtype=np.float32).astype(np.float64)
+    nb_pose = np.asarray(neighbour_poses, dtype=np.float32).astype(np.float64)
+    nb_read = np.asarray(neighbour_readings, dtype=np.float32)
+    ages = np.asarray(neighbour_ages_s, dtype=np.float64)
+    prev = np.asarray(previous_actions)
+    n = own_readings.shape[0]
+    if own_readings.shape != (n, c.n_sensors) or own_pose.shape != (n, 3):
+        raise ContractError(
+            f"own_readings must be [n, {c.n_sensors}] and own_pose [n, 3]; got {own_readings.shape} and {own_pose.shape}"
+        )
+    if nb_pose.ndim != 3 or nb_pose.shape[0] != n or nb_pose.shape[2] != 3:
+        raise ContractError(f"neighbour_poses must be [n, m, 3]; got {nb_pose.shape}")
+    m = nb_pose.shape[1]
+    if nb_read.shape != (n, m, c.n_sensors) or ages.shape != (n, m):
+        raise ContractError(
+            f"neighbour_readings must be [n, m, {c.n_sensors}] and neighbour_ages_s [n, m]; "
+            f"got {nb_read.shape} and {ages.shape} for m={m}"
+        )
+    if prev.shape != (n,) or not np.all((prev >= 0) & (prev < c.n_actions)):
+        raise ContractError(f"previous_actions must be [n] ints in 0..{c.n_actions - 1}; got {prev!r}")
+
+    out = np.zeros((n, c.features_per_step), dtype=np.float32)
+    out[:, : c.n_sensors] = own_readings
+    out[np.arange(n), c.features_per_step - c.n_actions + prev.astype(np.int64)] = 1.0
+
+    # absent-neighbour encoding first; present neighbours overwrite it below
+    for j in range(c.n_neighbours):
+        base = c.n_sensors + j * c.neighbour_block
+        out[:, base + c.n_sensors] = c.absent_neighbour_distance
+        out[:, base + c.n_sensors + 1] = c.absent_neighbour_bearing
+    if m == 0:
+        return out
+
+    dx = nb_pose[:, :, 0] - own_pose[:, None, 0]  # [n, m]
+    dy = nb_pose[:, :, 1] - own_pose[:, None, 1]
+    dist = np.hypot(dx, dy)
+    with np.errstate(invalid="ignore"):
+        fresh = np.isfinite(ages) & (ages >= 0.0) & (ages <= c.max_message_age_s) & np.isfinite(dist)
+    key = np.where(fresh, dist, np.inf)
+    # stable sort: ties resolved by message order, identical on every machine
+    order = np.argsort(key, axis=1, kind="stable")[:, : c.n_neighbours]  # [n, <=2]
+    rows = np.arange(n)[:, None]
+    chosen_fresh = fresh[rows, order]  # [n, k]
+    bearing = _wrap_pi(np.arctan2(dy, dx) - own_pose[:, None, 2]) / math.pi
+    for j in range(order.shape[1]):
+        sel = chosen_fresh[:, j]
+        if not np.any(sel):
+            continue
+        idx = order[sel, j]
+        who = np.nonzero(sel)[0]
+        base = c.n_sensors + j * c.neighbour_block
+        out[who, base : base + c.n_sensors] = nb_read[who, idx]
+        out[who, base + c.n_sensors] = np.minimum(dist[who, idx], c.distance_scale_m) / c.distance_scale_m
+        out[who, base + c.n_sensors + 1] = bearing[who, idx]
+    return out
+
+
+class ObservationWindow:
+    """The last ``history_k`` step blocks per robot, oldest first.
+
+    ``push`` returns the window ``[n, history_k, features_per_step]`` to feed the
+    policy.  The first push after ``reset`` fills every slot with that block, the
+    contract's padding rule.  Rows can be reset individually (a robot that
+    rejoins).
+    """
+
+    def __init__(self, n_robots: int, contract: Contract = CONTRACT_V1) -> None:
+        self.contract = contract
+        self._window = np.zeros((n_robots, contract.history_k, contract.features_per_step), dtype=np.float32)
+        self._empty = np.ones(n_robots, dtype=bool)
+
+    @property
+    def n_robots(self) -> int:
+        return self._window.shape[0]
+
+    def reset(self, rows: np.ndarray | None = None) -> None:
+        if rows is None:
+            self._empty[:] = True
+        else:
+            self._empty[rows] = True
+
+    def push(self, step_features: np.ndarray) -> np.ndarray:
+        step = np.asarray(step_features, dtype=np.float32)
+        if step.shape != (self.n_robots, self.contract.features_per_step):
+            raise ContractError(
+                f"step features must be [{self.n_robots}, {self.contract.features_per_step}]; got {step.shape}"
+            )
+        self._window[:, :-1] = self._window[:, 1:]
+        self._window[:, -1] = step
+        if np.any(self._empty):
+            self._window[self._empty] = step[self._empty][:, None, :]
+            self._empty[:] = False
+        return self._window.copy()
+
+    @property
+    def window(self) -> np.ndarray:
+        return self._window.copy()
