@@ -65,6 +65,7 @@ __all__ = [
     "ObservationWindow",
     "build_step_features",
     "readings_from_distances",
+    "quantise_distances",
     "contract_diff",
 ]
 
@@ -205,8 +206,25 @@ def contract_diff(mine: dict[str, Any], theirs: dict[str, Any]) -> list[str]:
 
 
 # ---- features ---------------------------------------------------------------------------------
+def quantise_distances(distances_m: np.ndarray, contract: Contract = CONTRACT_V1) -> np.ndarray:
+    """Distances on the contract's grid (1 cm), ``inf`` for nothing within range.
+
+    The twin applies this before readings leave the robot (in-process and over every
+    link), so every transport carries the values exactly and no double rounding can
+    make the deployed robot see something the trained policy did not.
+    """
+    d = np.asarray(distances_m, dtype=np.float64)
+    quantised = np.round(d / contract.reading_quantum_m) * contract.reading_quantum_m
+    with np.errstate(invalid="ignore"):
+        seen = np.isfinite(quantised) & (quantised <= contract.range_max_m + 1e-9)
+    return np.where(seen, quantised, np.inf)
+
+
 def readings_from_distances(distances_m: np.ndarray, contract: Contract = CONTRACT_V1) -> np.ndarray:
-    """Normalised readings in [0, 1] from ray distances (any shape; inf/nan = nothing seen)."""
+    """Normalised readings in [0, 1] from ray distances (any shape; inf/nan = nothing seen).
+
+    Idempotent on the output of :func:`quantise_distances` (it quantises first).
+    """
     d = np.asarray(distances_m, dtype=np.float64)
     quantised = np.round(d / contract.reading_quantum_m) * contract.reading_quantum_m
     span = contract.range_max_m - contract.range_min_m

@@ -1,0 +1,393 @@
+"""MAVLink 2 transport: record mapping, UDP/multicast/serial transports, loss and partial frames.
+
+The shared behaviour of every link is in test_link_contract.py; this file checks what is
+particular to MAVLink: the standard-message mapping (read back with pymavlink's stock
+common dialect, as a ground station would), signs and units, addresses, partial frames.
+Signing is in test_mavlink_signing.py.
+"""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import math
+import os
+import pty
+import select
+import socket
+import struct
+import sys
+import termios
+import tty
+import types
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common
+
+from runtime.contract import CONTRACT_V1
+from runtime.errors import ConfigError, UnknownNameError
+from runtime.links import LinkError, RejectedFrame, open_link
+from runtime.links.dialect import swarm as dialect
+from runtime.links.mavlink_codec import (
+    COMPONENT_FIRMWARE,
+    COMPONENT_RUNTIME,
+    WHEEL_COMMAND_TYPE_MASK,
+    MavlinkCodec,
+    MalformedFrame,
+    SequenceGap,
+)
+from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
+from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
+from tests.runtime.link_pairs_mavlink import free_udp_port, make_udp_pair
+
+ROBOT = 3
+INF = math.inf
+
+
+def f32(x: float) -> float:
+    return float(np.float32(x))
+
+
+def split_frames(datagram: bytes) -> list[bytes]:
+    """The MAVLink 2 frames of one datagram, by their length bytes."""
+    frames, pos = [], 0
+    while pos < len(datagram):
+        size = 10 + datagram[pos + 1] + 2 + (13 if datagram[pos + 2] & 1 else 0)
+        frames.append(datagram[pos : pos + size])
+        pos += size
+    return frames
+
+
+def stock_messages(datagram: bytes) -> list[Any]:
+    """Decode with pymavlink's own common dialect (what MAVProxy/QGC-style tools would see)."""
+    parser = common.MAVLink(None)
+    return [m for f in split_frames(datagram) for m in (parser.parse_buffer(f) or [])]
+
+
+def frame_of(record_datagram: bytes, name: str) -> Any:
+    return next(m for m in stock_messages(record_datagram) if m.get_type() == name)
+
+
+SENSOR = SensorFrame(
+    robot_id=ROBOT,
+    seq=70_001,
+    time_s=12.5,
+    readings_m=(0.1234, INF, 0.0, 0.5, 0.047, 0.504, 0.506, 0.3),
+    pose=(1.0, 2.0, 0.5),
+    pose_valid=True,
+    status=RobotStatus.OK,
+)
+
+
+@pytest.fixture
+def udp():
+    pair = make_udp_pair(None)
+    yield pair
+    pair.close()
+
+
+# ---- mapping, read with the stock common dialect ----------------------------------------------
+def test_sensor_frame_is_eight_distance_sensors_in_centimetres_with_nothing_seen_as_max_plus_one() -> None:
+    datagram = MavlinkCodec("firmware", ROBOT).encode(SENSOR)
+    sensors = [m for m in stock_messages(datagram) if m.get_type() == "DISTANCE_SENSOR"]
+    assert [m.id for m in sensors] == list(range(8))
+    assert [m.current_distance for m in sensors] == [12, 51, 0, 50, 5, 50, 51, 30]
+    assert {(m.min_distance, m.max_distance, m.type) for m in sensors} == {(1, 50, common.MAV_DISTANCE_SENSOR_INFRARED)}
+    assert {m.time_boot_ms for m in sensors} == {12_500}
+    assert all(m.orientation == common.MAV_SENSOR_ROTATION_CUSTOM for m in sensors)
+    # ps2 looks right: -1.5708 rad (ccw) in the contract = +1.5708 rad yaw about body FRD's z-down axis
+    assert CONTRACT_V1.sensor_angles_rad[2] == -1.5708
+    w, x, y, z = sensors[2].quaternion
+    assert (w, x, y, z) == pytest.approx((math.cos(0.7854), 0.0, 0.0, math.sin(0.7854)), abs=1e-6)
+
+
+def test_pose_goes_out_in_ned_and_yaw_clockwise() -> None:
+    datagram = MavlinkCodec("firmware", ROBOT).encode(SENSOR)  # pose x=1, y=2 (left), yaw=+0.5 (ccw)
+    pos = frame_of(datagram, "LOCAL_POSITION_NED")
+    att = frame_of(datagram, "ATTITUDE")
+    assert (pos.x, pos.y, pos.z) == (1.0, -2.0, 0.0)
+    assert att.yaw == -0.5
+    marker = [m for m in stock_messages(datagram)][-1]
+    assert marker.get_type().startswith("UNKNOWN_44100"), "the end marker is the dialect's SWARM_SENSOR_FRAME"
+
+
+def test_wheel_command_is_a_body_frd_velocity_target_with_clockwise_yaw_rate() -> None:
+    cmd = WheelCommand(ROBOT, seq=70_001, linear_mps=0.04, angular_radps=1.0, action=3)  # rotate ccw
+    msg = frame_of(MavlinkCodec("runtime", ROBOT).encode(cmd), "SET_POSITION_TARGET_LOCAL_NED")
+    assert msg.coordinate_frame == common.MAV_FRAME_BODY_FRD == 12
+    assert msg.type_mask == WHEEL_COMMAND_TYPE_MASK == 0x5C7  # position, acceleration, yaw ignored
+    assert (msg.target_system, msg.target_component) == (ROBOT, COMPONENT_FIRMWARE)
+    assert msg.vx == f32(0.04) and msg.vy == 0.0 and msg.yaw_rate == -1.0
+    assert (msg.x, msg.y, msg.z) == (4.0, 1.0, 70_001 - 65_536)  # action + 1, seq >> 16, seq & 0xffff
+
+
+def test_heartbeat_maps_role_status_and_seq() -> None:
+    firmware = frame_of(MavlinkCodec("firmware", ROBOT).encode(Heartbeat(ROBOT, 77, Role.FIRMWARE, RobotStatus.FAULT)), "HEARTBEAT")
+    assert (firmware.type, firmware.autopilot) == (common.MAV_TYPE_GROUND_ROVER, common.MAV_AUTOPILOT_GENERIC)
+    assert (firmware.system_status, firmware.custom_mode) == (common.MAV_STATE_EMERGENCY, 77)
+    assert firmware.get_srcSystem() == ROBOT and firmware.get_srcComponent() == COMPONENT_FIRMWARE
+    runtime = frame_of(MavlinkCodec("runtime", ROBOT).encode(Heartbeat(ROBOT, 1, Role.RUNTIME)), "HEARTBEAT")
+    assert (runtime.type, runtime.autopilot) == (common.MAV_TYPE_ONBOARD_CONTROLLER, common.MAV_AUTOPILOT_INVALID)
+    assert runtime.system_status == common.MAV_STATE_ACTIVE and runtime.get_srcComponent() == COMPONENT_RUNTIME
+
+
+def test_decoded_signs_follow_the_contract_frame() -> None:
+    fw, rt = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT)
+    got = rt.decode(fw.encode(SENSOR))
+    assert got is not None and got.pose == (1.0, 2.0, 0.5)
+    cmd = fw.decode(rt.encode(WheelCommand(ROBOT, 1, 0.0, -1.0, action=4)))  # rotate cw
+    assert cmd is not None and cmd.angular_radps == -1.0 and cmd.action == 4
+
+
+# ---- round trips ------------------------------------------------------------------------------
+def test_every_record_round_trips_over_udp(udp) -> None:
+    fw, rt = udp.firmware, udp.runtime
+    pose = (0.123456789, -1.5, 2.9)
+    fw.send(SensorFrame(ROBOT, 5, 1.2345, SENSOR.readings_m, pose, pose_valid=False, status=RobotStatus.BOOTING))
+    frame = rt.recv(2.0)
+    assert isinstance(frame, SensorFrame)
+    assert frame.pose == tuple(f32(p) for p in pose), "pose must be float32-exact"
+    assert frame.readings_m == (0.12, INF, 0.0, 0.5, 0.05, 0.5, INF, 0.3)
+    assert (frame.seq, frame.time_s, frame.pose_valid, frame.status) == (5, 1.234, False, RobotStatus.BOOTING)
+    rt.send(WheelCommand(ROBOT, 2**32 - 1, -0.04, 0.45678, action=-1))
+    assert fw.recv(2.0) == WheelCommand(ROBOT, 2**32 - 1, f32(-0.04), f32(0.45678), action=-1)
+    fw.send(Heartbeat(ROBOT, 9, Role.FIRMWARE, RobotStatus.STOPPED_BY_TIMEOUT))
+    assert rt.recv(2.0) == Heartbeat(ROBOT, 9, Role.FIRMWARE, RobotStatus.STOPPED_BY_TIMEOUT)
+    rt.send(Heartbeat(ROBOT, 10, Role.RUNTIME))
+    assert fw.recv(2.0) == Heartbeat(ROBOT, 10, Role.RUNTIME)
+    assert rt.stats.dropped == fw.stats.dropped == 0
+
+
+def test_neighbour_states_round_trip_over_udp() -> None:
+    listener = open_link("mavlink:udpin:127.0.0.1:0", robot_id=4, role="neighbour")
+    talker = open_link(f"mavlink:udpout:127.0.0.1:{listener.local_address[1]}", robot_id=ROBOT, role="neighbour")
+    try:
+        state = NeighbourState(ROBOT, 11, 3.2, (-0.25, 0.7071067811865476, -3.1), (INF, 0.08, 0.0123, 0.49, INF, 0.11, 0.3333, 0.05))
+        talker.send(state)
+        got = listener.recv(2.0)
+        assert got == talker.quantise(state)
+        assert got.pose == tuple(f32(p) for p in state.pose) and got.readings_m[:4] == (INF, 0.08, 0.01, 0.49)
+        listener.send(NeighbourState(4, 1, 0.5, (0.0, 0.0, 0.0), (INF,) * 8))
+        assert talker.recv(2.0) == NeighbourState(4, 1, 0.5, (0.0, 0.0, 0.0), (INF,) * 8)
+    finally:
+        talker.close()
+        listener.close()
+
+
+def test_multicast_links_hear_each_other_but_not_themselves() -> None:
+    address = f"mavlink:mcast:239.255.{os.getpid() % 250 + 1}.77:{free_udp_port()}"
+    a = open_link(address, robot_id=ROBOT, role="neighbour", interface="127.0.0.1")
+    b = open_link(address, robot_id=4, role="neighbour", interface="127.0.0.1")
+    try:
+        a.send(NeighbourState(ROBOT, 1, 1.0, (1.0, 2.0, 3.0), (0.1,) * 8))
+        assert b.recv(2.0) == NeighbourState(ROBOT, 1, 1.0, (1.0, 2.0, 3.0), (0.1,) * 8)
+        b.send(NeighbourState(4, 2, 1.0, (-1.0, 0.5, 0.0), (INF,) * 8))
+        assert a.recv(2.0) == NeighbourState(4, 2, 1.0, (-1.0, 0.5, 0.0), (INF,) * 8)
+        assert a.recv(0.1) is None and b.recv(0.1) is None
+        assert a.counters.echoes == 1 and b.counters.echoes == 1
+    finally:
+        a.close()
+        b.close()
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    seq=st.integers(0, 2**32 - 1),
+    time_ms=st.integers(0, 2**32 - 1),
+    readings=st.lists(st.one_of(st.floats(0.0, 0.8), st.just(INF)), min_size=8, max_size=8),
+    pose=st.tuples(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4), st.floats(-12.0, 12.0)),
+    v=st.floats(-1.0, 1.0),
+    w=st.floats(-20.0, 20.0),
+    action=st.integers(-1, 127),
+)
+def test_quantise_predicts_exactly_what_the_receiver_decodes(seq, time_ms, readings, pose, v, w, action) -> None:
+    fw, rt, nb = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT), MavlinkCodec("neighbour", 4)
+    frame = SensorFrame(ROBOT, seq, time_ms / 1000.0, tuple(readings), pose, status=RobotStatus.FAULT)
+    assert rt.decode(fw.encode(frame)) == fw.quantise(frame)
+    cmd = WheelCommand(ROBOT, seq, v, w, action)
+    assert fw.decode(rt.encode(cmd)) == rt.quantise(cmd)
+    state = NeighbourState(ROBOT, seq, time_ms / 1000.0, pose, tuple(readings))
+    assert nb.decode(rt.encode(state)) == rt.quantise(state)
+
+
+# ---- completeness and loss -----------------------------------------------------------------------
+def test_a_sensor_frame_with_missing_distance_sensors_is_not_delivered(udp) -> None:
+    injector = MavlinkCodec("firmware", ROBOT)  # same robot, same firmware component, its own header seqs
+    frames = split_frames(injector.encode(SENSOR))
+    assert len(frames) == 11
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.sendto(b"".join(frames[:2] + frames[4:]), udp.runtime.local_address)  # ps2 and ps3 missing
+        assert udp.runtime.recv(0.3) is None
+        assert udp.runtime.counters.incomplete == 1
+        raw.sendto(injector.encode(SENSOR), udp.runtime.local_address)
+        assert udp.runtime.recv(2.0) == injector.quantise(SENSOR)
+
+
+def test_a_sensor_frame_without_its_end_marker_is_not_delivered() -> None:
+    fw, rt = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT)
+    frames = split_frames(fw.encode(SENSOR))
+    assert rt.decode(b"".join(frames[:-1])) is None
+    second = fw.encode(SensorFrame(ROBOT, 8, 13.0, (0.2,) * 8, (0.0, 0.0, 0.0)))
+    assert rt.feed(second)[-1] == SensorFrame(ROBOT, 8, 13.0, (0.2,) * 8, (0.0, 0.0, 0.0))
+    assert rt.counters.incomplete == 1
+
+
+def test_header_sequence_gaps_are_counted_per_sender_and_duplicates_are_not(udp) -> None:
+    fw, rt = udp.firmware, udp.runtime
+    fw.simulate_loss()
+    fw.send(Heartbeat(ROBOT, 1, Role.FIRMWARE))  # lost: one frame
+    fw.send(Heartbeat(ROBOT, 2, Role.FIRMWARE))
+    assert rt.recv(2.0) == Heartbeat(ROBOT, 2, Role.FIRMWARE)
+    assert rt.stats.dropped == 1
+    fw.simulate_loss()
+    fw.send(SENSOR)  # lost: 11 frames
+    fw.send(Heartbeat(ROBOT, 3, Role.FIRMWARE))
+    assert rt.recv(2.0) == Heartbeat(ROBOT, 3, Role.FIRMWARE)
+    assert rt.stats.dropped == 12
+    codec = MavlinkCodec("runtime", ROBOT)
+    datagram = MavlinkCodec("firmware", ROBOT).encode(Heartbeat(ROBOT, 4, Role.FIRMWARE))
+    codec.feed(datagram)
+    assert not any(isinstance(i, SequenceGap) for i in codec.feed(datagram)), "a duplicate is no loss"
+
+
+def test_a_corrupted_frame_is_malformed_and_does_not_become_a_record() -> None:
+    fw, rt = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT)
+    good = fw.encode(Heartbeat(ROBOT, 1, Role.FIRMWARE))
+    for bit in range(len(good) * 8):
+        bad = bytearray(good)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        items = rt.feed(bytes(bad))
+        assert items and all(isinstance(i, (MalformedFrame, SequenceGap)) for i in items), (bit, items)
+    assert rt.counters.internal_errors == 0
+
+
+# ---- roles and destinations ----------------------------------------------------------------------
+def test_firmware_rejects_wheel_commands_for_another_robot() -> None:
+    firmware = MavlinkCodec("firmware", ROBOT)
+    with pytest.raises(RejectedFrame, match="robot 4"):
+        firmware.decode(MavlinkCodec("runtime", 4).encode(WheelCommand(4, 1, 0.0, 0.0)))
+    assert firmware.decode(MavlinkCodec("runtime", ROBOT).encode(WheelCommand(ROBOT, 1, 0.0, 0.0))) is not None
+
+
+def test_records_a_role_does_not_take_are_ignored_not_errors() -> None:
+    runtime = MavlinkCodec("runtime", ROBOT)
+    assert runtime.feed(MavlinkCodec("runtime", 4).encode(WheelCommand(4, 1, 0.0, 0.0))) == []
+    assert runtime.feed(MavlinkCodec("firmware", 5).encode(SensorFrame(5, 1, 1.0, (INF,) * 8, (0, 0, 0)))) == []
+    assert runtime.counters.ignored == 2
+
+
+def test_a_link_refuses_to_send_another_robots_record(udp) -> None:
+    with pytest.raises(MessageError, match="robot 3"):
+        udp.firmware.send(SensorFrame(9, 1, 1.0, (INF,) * 8, (0.0, 0.0, 0.0)))
+
+
+def test_times_outside_the_uint32_millisecond_range_cannot_be_sent() -> None:
+    with pytest.raises(MessageError, match="uint32 ms"):
+        MavlinkCodec("firmware", ROBOT).encode(SensorFrame(ROBOT, 1, -1.0, (INF,) * 8, (0.0, 0.0, 0.0)))
+
+
+# ---- addresses and transports ---------------------------------------------------------------
+def test_a_port_in_use_is_a_clear_link_error() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as holder:
+        holder.bind(("127.0.0.1", 0))
+        port = holder.getsockname()[1]
+        address = f"mavlink:udpin:127.0.0.1:{port}"
+        with pytest.raises(LinkError) as info:
+            open_link(address, robot_id=ROBOT)
+    assert str(info.value) == f"{address}: port {port} is already in use"
+
+
+def test_an_unknown_address_form_lists_the_valid_ones() -> None:
+    with pytest.raises(UnknownNameError) as info:
+        open_link("mavlink:tcp:127.0.0.1:5760", robot_id=ROBOT)
+    for form in ADDRESS_FORMS:
+        assert form in str(info.value)
+    with pytest.raises(ConfigError, match="port"):
+        parse_mavlink_address("mavlink:udpin:127.0.0.1:http")
+    with pytest.raises(ConfigError, match="65535"):
+        parse_mavlink_address("mavlink:udpout:127.0.0.1:70000")
+    assert parse_mavlink_address("mavlink:serial:/dev/ttyAMA0:115200").port == 115200
+    assert parse_mavlink_address("mavlink:udpout:[::1]:14550").host == "::1"
+
+
+def test_options_are_checked() -> None:
+    with pytest.raises(ConfigError, match="needs robot_id"):
+        open_link("mavlink:udpin:127.0.0.1:0", role="runtime")
+    with pytest.raises(ConfigError, match="role must be one of: runtime, firmware, bridge, neighbour"):
+        open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="pilot")
+
+
+def test_udpin_sends_nothing_before_it_heard_a_peer_and_ignores_junk_senders() -> None:
+    link = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="runtime")
+    try:
+        link.send(Heartbeat(ROBOT, 1, Role.RUNTIME))
+        assert link.stats.dropped == 1 and link.stats.sent == 0
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.sendto(b"\xfd\x09junk that is not a frame", link.local_address)
+            assert link.recv(0.2) is None
+        assert link.stats.malformed == 1 and link.peer is None
+    finally:
+        link.close()
+
+
+def test_serial_without_pyserial_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "serial", None)  # import serial -> ImportError
+    with pytest.raises(LinkError, match="pip install pyserial"):
+        open_link("mavlink:serial:/dev/ttyUSB0:115200", robot_id=ROBOT, role="runtime")
+
+
+class _PtySerial:
+    """The slice of pyserial's Serial the link uses, over a pseudo-terminal (pyserial is not installed)."""
+
+    def __init__(self, port: str, baudrate: int, timeout: float | None = None) -> None:
+        self.fd = os.open(port, os.O_RDWR | os.O_NOCTTY)
+        tty.setraw(self.fd)
+        self.baudrate = baudrate
+        self.timeout = timeout
+
+    @property
+    def in_waiting(self) -> int:
+        return struct.unpack("i", fcntl.ioctl(self.fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+
+    def read(self, size: int = 1) -> bytes:
+        ready, _, _ = select.select([self.fd], [], [], self.timeout)
+        return os.read(self.fd, size) if ready else b""
+
+    def write(self, data: bytes) -> int:
+        return os.write(self.fd, data)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def test_serial_links_reassemble_frames_split_across_reads_and_skip_line_noise(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "serial", types.SimpleNamespace(Serial=_PtySerial))
+    master, slave = pty.openpty()
+    tty.setraw(master)
+    link = open_link(f"mavlink:serial:{os.ttyname(slave)}:115200", robot_id=ROBOT, role="runtime")
+    try:
+        firmware = MavlinkCodec("firmware", ROBOT, framing="stream")
+        data = b"\x00noise\xfd" + firmware.encode(SENSOR) + firmware.encode(Heartbeat(ROBOT, 2, Role.FIRMWARE))
+        for k in range(0, len(data), 37):  # odd-sized chunks: frames straddle reads
+            os.write(master, data[k : k + 37])
+        assert link.recv(2.0) == firmware.quantise(SENSOR)
+        assert link.recv(2.0) == Heartbeat(ROBOT, 2, Role.FIRMWARE)
+        assert link.stats.malformed == 1  # the noise, once
+        link.send(WheelCommand(ROBOT, 5, 0.04, 0.0, action=1))
+        chunks = b""
+        while len(chunks) < 10 or len(chunks) < 12 + chunks[1]:
+            ready, _, _ = select.select([master], [], [], 2.0)
+            assert ready, "the WheelCommand never reached the serial line"
+            chunks += os.read(master, 512)
+        assert firmware.decode(chunks) == link.quantise(WheelCommand(ROBOT, 5, 0.04, 0.0, action=1))
+    finally:
+        link.close()
+        for fd in (master, slave):
+            try:
+                os.close(fd)
+            except OSError as exc:
+                assert exc.errno == errno.EBADF

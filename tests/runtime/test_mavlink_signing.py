@@ -1,0 +1,277 @@
+"""MAVLink 2 message signing: what a keyed link accepts and refuses, and a fuzz of the decoder.
+
+Signing on both ends (the ``mavlink-udp-signed`` pair); forged, unsigned, replayed and
+badly timed frames come from a raw socket.  The far-future forgery test is the one
+pymavlink's own ``check_signature`` fails (it moves the stream's timestamp floor before
+checking the HMAC); the test beside it shows that failure, so the guard is known to bite.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import random
+import signal
+import socket
+import struct
+import time
+from collections.abc import Iterator
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from runtime.errors import ConfigError
+from runtime.links import RejectedFrame, open_link
+from runtime.links.base import MalformedFrame
+from runtime.links.dialect import swarm as dialect
+from runtime.links.mavlink_codec import (
+    MavlinkCodec,
+    SequenceGap,
+    SigningConfig,
+    load_signing_key,
+    signing_timestamp,
+)
+from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
+from tests.runtime.link_pairs_mavlink import TEST_KEY, make_udp_pair
+
+ROBOT = 3
+WRONG_KEY = hashlib.sha256(b"not the swarm key").digest()
+YEAR_S = 365 * 24 * 3600.0
+
+
+def heartbeat(seq: int) -> Heartbeat:
+    return Heartbeat(ROBOT, seq, Role.FIRMWARE, RobotStatus.OK)
+
+
+def firmware_codec(key: bytes | None, clock_offset_s: float = 0.0, link_id: int = 0) -> MavlinkCodec:
+    signing = None if key is None else SigningConfig(key, link_id=link_id)
+    return MavlinkCodec("firmware", ROBOT, signing=signing, clock=lambda: time.time() + clock_offset_s)
+
+
+@pytest.fixture
+def signed():
+    pair = make_udp_pair(TEST_KEY)
+    yield pair
+    pair.close()
+
+
+def send_raw(pair, datagram: bytes) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.sendto(datagram, pair.runtime.local_address)
+
+
+def test_genuine_signed_frames_are_accepted(signed) -> None:
+    frame = SensorFrame(ROBOT, 1, 2.0, (0.1,) * 8, (0.5, -0.5, 1.0))
+    signed.firmware.send(frame)
+    assert signed.runtime.recv(2.0) == signed.firmware.quantise(frame)
+    signed.runtime.send(WheelCommand(ROBOT, 1, 0.04, 0.0, action=1))
+    assert signed.firmware.recv(2.0) == signed.runtime.quantise(WheelCommand(ROBOT, 1, 0.04, 0.0, action=1))
+    assert signed.runtime.stats.rejected == signed.firmware.stats.rejected == 0
+
+
+def test_unsigned_frames_from_a_rogue_socket_are_rejected_and_cannot_steal_the_replies(signed) -> None:
+    peer = signed.runtime.peer
+    send_raw(signed, firmware_codec(None).encode(heartbeat(1)))
+    assert signed.runtime.recv(0.2) is None
+    assert signed.runtime.stats.rejected == 1
+    assert signed.runtime.peer == peer, "an unsigned sender must not become the udpin peer"
+
+
+def test_frames_signed_with_a_wrong_key_are_rejected(signed) -> None:
+    send_raw(signed, firmware_codec(WRONG_KEY).encode(SensorFrame(ROBOT, 1, 1.0, (0.1,) * 8, (0.0, 0.0, 0.0))))
+    assert signed.runtime.recv(0.2) is None
+    assert signed.runtime.stats.rejected == 11  # every frame of the sensor frame
+    assert signed.runtime.stats.received == 0
+
+
+def test_a_replayed_genuine_frame_is_rejected(signed) -> None:
+    genuine = firmware_codec(TEST_KEY).encode(heartbeat(7))
+    send_raw(signed, genuine)
+    assert signed.runtime.recv(2.0) == heartbeat(7)
+    send_raw(signed, genuine)
+    assert signed.runtime.recv(0.2) is None
+    assert signed.runtime.stats.rejected == 1
+
+
+def test_a_forged_far_future_frame_does_not_lock_out_genuine_frames(signed) -> None:
+    forged = firmware_codec(WRONG_KEY, clock_offset_s=YEAR_S).encode(heartbeat(666))
+    send_raw(signed, forged)
+    assert signed.runtime.recv(0.2) is None
+    assert signed.runtime.stats.rejected == 1
+    for seq in (1, 2, 3):
+        signed.firmware.send(heartbeat(seq))
+        assert signed.runtime.recv(2.0) == heartbeat(seq), "a genuine frame after the forgery was refused"
+    assert signed.runtime.stats.rejected == 1
+
+
+def test_pymavlinks_own_check_would_lock_out_genuine_frames_after_the_same_forgery() -> None:
+    """The guard above is meaningful: pymavlink's parser refuses the genuine frame."""
+    forged = firmware_codec(WRONG_KEY, clock_offset_s=YEAR_S).encode(heartbeat(666))
+    genuine = firmware_codec(TEST_KEY).encode(heartbeat(1))
+    mav = dialect.MAVLink(None)
+    mav.robust_parsing = True
+    mav.signing.secret_key = TEST_KEY
+    mav.signing.timestamp = signing_timestamp(time.time())
+    assert mav.parse_buffer(genuine)[0].get_type() == "HEARTBEAT"  # sanity: it verifies good frames
+    mav2 = dialect.MAVLink(None)
+    mav2.robust_parsing = True
+    mav2.signing.secret_key = TEST_KEY
+    mav2.signing.timestamp = signing_timestamp(time.time())
+    assert mav2.parse_buffer(forged)[0].get_type() == "BAD_DATA"
+    after = mav2.parse_buffer(genuine)[0].get_type()
+    if after == "HEARTBEAT":
+        pytest.skip("this pymavlink no longer advances the timestamp floor before the HMAC check")
+    assert after == "BAD_DATA"
+
+
+def test_a_genuine_frame_with_a_far_future_timestamp_is_rejected_and_moves_nothing(signed) -> None:
+    send_raw(signed, firmware_codec(TEST_KEY, clock_offset_s=120.0).encode(heartbeat(1)))
+    assert signed.runtime.recv(0.2) is None
+    assert signed.runtime.stats.rejected == 1
+    signed.firmware.send(heartbeat(2))
+    assert signed.runtime.recv(2.0) == heartbeat(2)
+
+
+def test_a_new_stream_that_starts_in_the_past_is_rejected(signed) -> None:
+    # another link id: a stream the receiver has never seen, recorded two minutes ago
+    send_raw(signed, firmware_codec(TEST_KEY, clock_offset_s=-120.0, link_id=9).encode(heartbeat(1)))
+    assert signed.runtime.recv(0.2) is None
+    assert signed.runtime.stats.rejected == 1
+
+
+def test_the_link_id_is_covered_by_the_signature(signed) -> None:
+    frame = bytearray(firmware_codec(TEST_KEY).encode(heartbeat(1)))
+    frame[-13] ^= 0x01
+    send_raw(signed, bytes(frame))
+    assert signed.runtime.recv(0.2) is None
+    assert signed.runtime.stats.rejected == 1
+
+
+def test_outgoing_timestamps_strictly_increase_even_when_the_clock_steps_back() -> None:
+    times = iter([1.7e9 + 10.0] * 3 + [1.7e9] * 3)
+    codec = MavlinkCodec("firmware", ROBOT, signing=SigningConfig(TEST_KEY), clock=lambda: next(times))
+    stamps = [int.from_bytes(codec.encode(heartbeat(k))[-12:-6], "little") for k in range(6)]
+    assert all(b > a for a, b in zip(stamps, stamps[1:])), stamps
+    assert stamps[0] == signing_timestamp(1.7e9 + 10.0)
+
+
+def test_signing_keys_load_from_bytes_or_files(tmp_path) -> None:
+    raw = tmp_path / "key.bin"
+    raw.write_bytes(TEST_KEY)
+    hexed = tmp_path / "key.hex"
+    hexed.write_text(TEST_KEY.hex() + "\n")
+    assert load_signing_key(signing_key_file=raw) == TEST_KEY == load_signing_key(signing_key_file=hexed)
+    assert load_signing_key(TEST_KEY) == TEST_KEY and load_signing_key() is None
+    with pytest.raises(ConfigError, match="32 bytes; got 5 bytes"):
+        load_signing_key(b"short")
+    with pytest.raises(ConfigError, match="not both"):
+        load_signing_key(TEST_KEY, raw)
+    with pytest.raises(ConfigError, match="cannot read"):
+        open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, signing_key_file=tmp_path / "missing")
+
+
+# ---- fuzz: only MalformedFrame / RejectedFrame ever come out -------------------------------------
+ALLOWED = (SensorFrame, WheelCommand, NeighbourState, Heartbeat, MalformedFrame, RejectedFrame, SequenceGap)
+
+
+@pytest.fixture
+def no_hang() -> Iterator[None]:
+    """Fail (instead of hanging CI) if a fuzz test runs for more than a minute."""
+
+    def expire(signum: int, frame: object) -> None:
+        raise TimeoutError("decoder fuzz test hung")
+
+    previous = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(60)
+    try:
+        yield
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _receivers() -> list[MavlinkCodec]:
+    return [
+        MavlinkCodec("runtime", ROBOT),
+        MavlinkCodec("firmware", ROBOT, signing=SigningConfig(TEST_KEY)),
+        MavlinkCodec("bridge", framing="stream"),
+        MavlinkCodec("bridge", signing=SigningConfig(TEST_KEY), framing="stream"),
+    ]
+
+
+def _check(receivers: list[MavlinkCodec], data: bytes) -> None:
+    for codec in receivers:
+        items = codec.feed(data)
+        assert all(isinstance(i, ALLOWED) for i in items), items
+        assert codec.counters.internal_errors == 0
+
+
+_SAMPLES = [
+    SensorFrame(ROBOT, 9, 4.5, (0.1, math.inf, 0.0, 0.5, 0.2, 0.3, 0.04, 0.45), (1.0, -2.0, 3.0)),
+    WheelCommand(ROBOT, 70_000, 0.04, -1.0, action=4),
+    NeighbourState(ROBOT, 3, 1.0, (0.1, 0.2, 0.3), (0.2,) * 8),
+    Heartbeat(ROBOT, 1, Role.RUNTIME, RobotStatus.FAULT),
+]
+
+
+@pytest.mark.slow
+@settings(max_examples=700, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=600))
+def test_random_bytes_only_ever_decode_into_link_errors(no_hang, data: bytes) -> None:
+    _check(_receivers(), data)
+
+
+@pytest.mark.slow
+@settings(max_examples=700, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    which=st.integers(0, len(_SAMPLES) - 1),
+    key=st.sampled_from([None, TEST_KEY]),
+    flips=st.lists(st.integers(0, 10_000), min_size=1, max_size=3),
+    cut=st.integers(0, 700),
+)
+def test_bit_flipped_and_truncated_frames_only_ever_decode_into_link_errors(no_hang, which, key, flips, cut) -> None:
+    sender = MavlinkCodec("bridge", signing=None if key is None else SigningConfig(key))
+    data = bytearray(sender.encode(_SAMPLES[which]))
+    for bit in flips:
+        bit %= len(data) * 8
+        data[bit // 8] ^= 1 << (bit % 8)
+    _check(_receivers(), bytes(data[: max(1, cut)]) if cut < len(data) else bytes(data))
+
+
+def _frame_with_valid_crc(msgid: int, payload: bytes, sysid: int, compid: int, key: bytes | None) -> bytes:
+    """A correctly framed (and signed, with a key) MAVLink 2 frame around an arbitrary payload."""
+    flags = 0x01 if key is not None else 0x00
+    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), flags, 0, 0, sysid, compid, msgid & 0xFFFF, msgid >> 16)
+    crc = dialect.x25crc(header[1:] + payload)
+    crc.accumulate(bytes((dialect.mavlink_map[msgid].crc_extra,)))
+    frame = header + payload + struct.pack("<H", crc.crc)
+    if key is not None:
+        frame += bytes((0,)) + signing_timestamp(time.time()).to_bytes(6, "little")
+        frame += hashlib.sha256(key + frame).digest()[:6]
+    return frame
+
+
+_MSG_IDS = sorted(dialect.mavlink_map)
+_OURS = [0, 30, 32, 84, 132, 44100, 44101]
+
+
+@pytest.mark.slow
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    msgid=st.one_of(st.sampled_from(_OURS), st.sampled_from(_MSG_IDS)),
+    payload=st.binary(min_size=1, max_size=255),
+    sysid=st.sampled_from([ROBOT, 4, 0, 255]),
+    compid=st.sampled_from([1, 191, 192, 240, 0]),
+    signed=st.booleans(),
+)
+def test_well_framed_frames_with_random_payloads_only_ever_decode_into_records_or_link_errors(
+    no_hang, msgid, payload, sysid, compid, signed
+) -> None:
+    frame = _frame_with_valid_crc(msgid, payload, sysid, compid, TEST_KEY if signed else None)
+    receivers = _receivers()
+    _check(receivers, frame)
+    # a sensor frame's parts in random order with random contents: still only records or errors
+    rng = random.Random(len(payload) * 1000 + msgid)
+    parts = [_frame_with_valid_crc(rng.choice(_OURS), payload, ROBOT, 1, TEST_KEY if signed else None) for _ in range(4)]
+    _check(receivers, b"".join(parts))

@@ -1,0 +1,293 @@
+"""Double DQN learner with importance-weighted loss (thesis 5.5, 5.6, Algorithm 4, section 6.1).
+
+One :meth:`DoubleDQN.update` is one learner step of Algorithm 4, given a minibatch sampled from
+the prioritized replay memory:
+
+1. Double-DQN target (van Hasselt et al.): the online network picks the next action, the target
+   network scores it, and termination stops the bootstrap::
+
+       a*_j = argmax_a Q(s'_j, a)                        (online)
+       z_j  = r_j + gamma * (1 - terminated_j) * Q_hat(s'_j, a*_j)   (target)
+
+2. TD error ``delta_j = z_j - Q(s_j, a_j)`` with the weights *before* this step; it is returned for
+   the priority update ``p_j = |delta_j| + xi``.
+3. One optimiser step on ``L = (1/B) sum_j w_j (z_j - Q(s_j, a_j))^2`` (eq. 5.25).
+4. Every ``target_copy_steps`` (C = 20) learner steps, the target network becomes a hard copy of
+   the online network.
+
+Acting during training uses the online network (Algorithm 4: "Find Q(lambda_t, a)" with the
+policy network) through Boltzmann exploration.  Between stages, :meth:`load_target_into_both`
+implements "stage j starts from stage j-1's TARGET weights".
+
+Threads: the learner runs on the CPU and leaves ``torch.set_num_threads`` to the caller.
+
+Departures from the thesis and its code (deliberate):
+
+* Terminated transitions use ``z = r`` (the thesis' text says so; its code bootstrapped through
+  terminal states).  Truncation by the step limit is not termination and still bootstraps.
+* Optimiser: SGD as in the thesis by default, Adam selectable; the thesis gives no momentum, so
+  SGD has none unless ``sgd_momentum`` is set.
+* Optional gradient-norm clipping (``grad_clip_norm``), off by default as in the thesis; the
+  gradient norm is reported in the step statistics either way.
+* :meth:`load_target_into_both` starts a fresh optimiser state by default (the optimiser's
+  moments belong to the previous stage's trajectory); pass ``reset_optimizer=False`` to keep it.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+from dataclasses import dataclass, field, fields
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from runtime.errors import ConfigError, ContractError, UnknownNameError
+from training.exploration import DEFAULT_MIN_TEMPERATURE, boltzmann_action
+from training.modules import LSTMQNetwork, QNetworkConfig
+
+__all__ = ["DQNConfig", "DoubleDQN", "TransitionBatch", "OPTIMIZERS"]
+
+logger = logging.getLogger(__name__)
+
+OPTIMIZERS = ("sgd", "adam")
+
+
+class TransitionBatch(Protocol):
+    """What :meth:`DoubleDQN.update` reads (``training.replay.Batch`` satisfies it)."""
+
+    obs: np.ndarray  # [B, K, F] float32
+    action: np.ndarray  # [B] int
+    reward: np.ndarray  # [B] float
+    next_obs: np.ndarray  # [B, K, F] float32
+    terminated: np.ndarray  # [B] bool
+    weights: np.ndarray  # [B] float
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Learner settings; defaults are the thesis' (6.1 and Table 6.2, stage 1)."""
+
+    gamma: float = 0.9
+    target_copy_steps: int = 20  # C: learner steps between hard target copies
+    optimizer: str = "sgd"  # one of OPTIMIZERS
+    learning_rate: float = 1e-3  # stage 1; later stages call set_learning_rate
+    batch_size: int = 2000  # B: the runner samples this many per learner step
+    grad_clip_norm: float | None = None  # None: no clipping (thesis)
+    sgd_momentum: float = 0.0
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    adam_eps: float = 1e-8
+    network: QNetworkConfig = field(default_factory=QNetworkConfig)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ConfigError(f"gamma must lie in [0, 1], got {self.gamma}")
+        if int(self.target_copy_steps) < 1:
+            raise ConfigError(f"target_copy_steps must be a positive integer, got {self.target_copy_steps}")
+        if self.optimizer not in OPTIMIZERS:
+            raise UnknownNameError(f"unknown optimizer {self.optimizer!r}; valid: {', '.join(OPTIMIZERS)}")
+        if not self.learning_rate > 0.0:
+            raise ConfigError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if int(self.batch_size) < 1:
+            raise ConfigError(f"batch_size must be a positive integer, got {self.batch_size}")
+        if self.grad_clip_norm is not None and not self.grad_clip_norm > 0.0:
+            raise ConfigError(f"grad_clip_norm must be > 0 or None (no clipping), got {self.grad_clip_norm}")
+        if not 0.0 <= self.sgd_momentum < 1.0:
+            raise ConfigError(f"sgd_momentum must lie in [0, 1), got {self.sgd_momentum}")
+        object.__setattr__(self, "adam_betas", tuple(float(b) for b in self.adam_betas))
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> "DQNConfig":
+        """Build from a TOML table (``network`` may be a sub-table); unknown keys are an error."""
+        valid = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - valid)
+        if unknown:
+            raise ConfigError(f"unknown learner setting(s) {unknown}; valid: {sorted(valid)}")
+        kwargs = dict(data)
+        if isinstance(kwargs.get("network"), Mapping):
+            kwargs["network"] = QNetworkConfig.from_mapping(kwargs["network"])
+        return cls(**kwargs)
+
+
+NetworkSpec = Callable[[], nn.Module] | nn.Module | None
+
+
+class DoubleDQN:
+    """Online and target Q-networks, the optimiser, and one-step Double-DQN updates.
+
+    ``network`` is a factory (called once; the target is a deep copy), a module (used as the
+    online network; the target is a deep copy), or None for ``LSTMQNetwork(config.network)``
+    initialised from ``seed``.  Online and target start with identical weights.
+    """
+
+    def __init__(self, config: DQNConfig = DQNConfig(), network: NetworkSpec = None, *, seed: int | None = None) -> None:
+        self.config = config
+        if network is None:
+            generator = torch.Generator().manual_seed(seed) if seed is not None else None
+            online = LSTMQNetwork(config.network, generator=generator)
+        elif isinstance(network, nn.Module):
+            online = network
+        elif callable(network):
+            online = network()
+            if not isinstance(online, nn.Module):
+                raise ConfigError(f"network factory must return a torch.nn.Module, got {type(online).__name__}")
+        else:
+            raise ConfigError(f"network must be a factory, an nn.Module or None, got {type(network).__name__}")
+        self.online: nn.Module = online
+        self.target: nn.Module = copy.deepcopy(online)
+        self.target.requires_grad_(False)
+        self.target.eval()
+        self.online.train()
+        self._learning_rate = float(config.learning_rate)
+        self.optimizer = self._make_optimizer()
+        self.learner_steps = 0  # total update() calls
+        self.steps_since_copy = 0  # update() calls since the target was last set
+
+    # ---- acting -------------------------------------------------------------------------------
+    def q_values(self, windows: np.ndarray | torch.Tensor) -> np.ndarray:
+        """Online-network Q-values [n, A] for windows [n, K, F]."""
+        x = self._as_tensor(windows, "windows")
+        with torch.inference_mode():
+            return self.online(x).numpy().astype(np.float64)
+
+    def act(
+        self,
+        windows: np.ndarray | torch.Tensor,
+        temperature: float,
+        rng: np.random.Generator,
+        min_temperature: float = DEFAULT_MIN_TEMPERATURE,
+    ) -> np.ndarray:
+        """Boltzmann actions [n] (int64) from the online network; greedy when T < min_temperature."""
+        return boltzmann_action(self.q_values(windows), temperature, rng, min_temperature)
+
+    # ---- learning -----------------------------------------------------------------------------
+    @torch.no_grad()
+    def compute_targets(self, reward: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
+        """Double-DQN targets z [B] from rewards [B], next windows [B, K, F], termination flags [B]."""
+        next_action = self.online(next_obs).argmax(dim=1, keepdim=True)  # [B, 1]  online selects
+        next_q = self.target(next_obs).gather(1, next_action).squeeze(1)  # [B]   target evaluates
+        not_done = (~terminated).to(next_q.dtype)  # [B]   0 where terminated: z = r
+        return reward + self.config.gamma * not_done * next_q
+
+    def update(self, batch: TransitionBatch) -> dict[str, Any]:
+        """One learner step on ``batch``; returns statistics and the TD errors for the priorities.
+
+        Keys: ``td_errors`` (np.ndarray [B], z - Q before the step), ``loss``, ``mean_abs_td``,
+        ``mean_q`` (Q(s, a) before the step), ``mean_target``, ``grad_norm`` (before clipping),
+        ``learning_rate``, ``learner_steps`` (after the step) and ``target_copied``.
+        """
+        obs = self._as_tensor(batch.obs, "obs")  # [B, K, F]
+        next_obs = self._as_tensor(batch.next_obs, "next_obs")  # [B, K, F]
+        b = obs.shape[0]
+        action = torch.as_tensor(np.asarray(batch.action), dtype=torch.int64).reshape(-1)  # [B]
+        reward = torch.as_tensor(np.asarray(batch.reward), dtype=torch.float32).reshape(-1)  # [B]
+        terminated = torch.as_tensor(np.asarray(batch.terminated), dtype=torch.bool).reshape(-1)  # [B]
+        weights = torch.as_tensor(np.asarray(batch.weights), dtype=torch.float32).reshape(-1)  # [B]
+        for name, t in (("action", action), ("reward", reward), ("terminated", terminated), ("weights", weights)):
+            if t.shape[0] != b:
+                raise ContractError(f"batch {name} has {t.shape[0]} entries; obs has {b}")
+        if next_obs.shape != obs.shape:
+            raise ContractError(f"batch next_obs has shape {tuple(next_obs.shape)}; obs has {tuple(obs.shape)}")
+
+        z = self.compute_targets(reward, next_obs, terminated)  # [B]
+        q_all = self.online(obs)  # [B, A]
+        n_actions = q_all.shape[1]
+        if b and (int(action.min()) < 0 or int(action.max()) >= n_actions):
+            raise ContractError(f"batch actions must lie in [0, {n_actions}), got [{int(action.min())}, {int(action.max())}]")
+        q = q_all.gather(1, action[:, None]).squeeze(1)  # [B]
+        delta = z - q  # [B]
+        loss = (weights * delta.pow(2)).mean()  # eq. 5.25
+
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        max_norm = self.config.grad_clip_norm if self.config.grad_clip_norm is not None else float("inf")
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), max_norm)
+        self.optimizer.step()
+
+        self.learner_steps += 1
+        self.steps_since_copy += 1
+        copied = self.steps_since_copy >= self.config.target_copy_steps
+        if copied:
+            self.sync_target()
+
+        td = delta.detach().numpy().astype(np.float64)
+        return {
+            "td_errors": td,
+            "loss": float(loss.detach()),
+            "mean_abs_td": float(np.abs(td).mean()) if b else 0.0,
+            "mean_q": float(q.detach().mean()) if b else 0.0,
+            "mean_target": float(z.mean()) if b else 0.0,
+            "grad_norm": float(grad_norm),
+            "learning_rate": self._learning_rate,
+            "learner_steps": self.learner_steps,
+            "target_copied": copied,
+        }
+
+    def sync_target(self) -> None:
+        """Hard copy: target weights = online weights."""
+        self.target.load_state_dict(self.online.state_dict())
+        self.steps_since_copy = 0
+
+    # ---- stages -------------------------------------------------------------------------------
+    @property
+    def learning_rate(self) -> float:
+        return self._learning_rate
+
+    def set_learning_rate(self, learning_rate: float) -> None:
+        """Change the optimiser's step size (Algorithm 4: reduced from stage to stage)."""
+        if not learning_rate > 0.0:
+            raise ConfigError(f"learning_rate must be > 0, got {learning_rate}")
+        self._learning_rate = float(learning_rate)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self._learning_rate
+
+    def load_target_into_both(self, target_state: Mapping[str, torch.Tensor], reset_optimizer: bool = True) -> None:
+        """Start a stage from the previous stage's TARGET weights: copy them into online and target."""
+        self.online.load_state_dict(target_state)
+        self.target.load_state_dict(target_state)
+        self.steps_since_copy = 0
+        logger.info("learner: online and target set from the previous stage's target (optimizer %s)",
+                    "reset" if reset_optimizer else "kept")
+        if reset_optimizer:
+            self.optimizer = self._make_optimizer()
+
+    # ---- checkpoints --------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Online, target and optimiser states plus counters (tensors, dicts and ints only)."""
+        return {
+            "online": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "learning_rate": self._learning_rate,
+            "learner_steps": self.learner_steps,
+            "steps_since_copy": self.steps_since_copy,
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        missing = sorted({"online", "target", "optimizer", "learner_steps", "steps_since_copy"} - set(state))
+        if missing:
+            raise ConfigError(f"learner state is missing keys {missing}")
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self._learning_rate = float(state.get("learning_rate", self.optimizer.param_groups[0]["lr"]))
+        for group in self.optimizer.param_groups:
+            group["lr"] = self._learning_rate
+        self.learner_steps = int(state["learner_steps"])
+        self.steps_since_copy = int(state["steps_since_copy"])
+
+    # ---- helpers ------------------------------------------------------------------------------
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        params = self.online.parameters()
+        if self.config.optimizer == "sgd":
+            return torch.optim.SGD(params, lr=self._learning_rate, momentum=self.config.sgd_momentum)
+        return torch.optim.Adam(params, lr=self._learning_rate, betas=self.config.adam_betas, eps=self.config.adam_eps)
+
+    @staticmethod
+    def _as_tensor(x: np.ndarray | torch.Tensor, name: str) -> torch.Tensor:
+        t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+        if t.ndim != 3:
+            raise ContractError(f"{name} must be [B, history_k, features], got shape {tuple(t.shape)}")
+        return t.to(torch.float32)

@@ -1,0 +1,430 @@
+"""The multi-stage training runner (thesis Algorithm 4), readable top to bottom.
+
+::
+
+    for stage j in curriculum:                      # robots, episodes, steps, T_B, lr
+        j > 1: online = target = stage j-1's target weights; lr reduced
+        replay memory kept (never reset between stages; p_MAX = 1 again)
+        for episode e:
+            T = T_B * linear decay to 0 at the last episode
+            obs = env.reset(seed(run seed, j, e))
+            for t in steps:
+                a = Boltzmann(Q_online(obs), T)          # one shared network, every robot
+                obs', D, collisions = env.step(a)
+                r = thesis reward (sigma, U_M, U_C, sgn of "only i moved")
+                every live robot's (obs, a, r, obs', terminated) -> replay at p_MAX
+                updates_per_step x: sample B with beta (0.1 -> 1 within the stage),
+                                    Double-DQN step, priorities |delta| + xi
+            metrics row; checkpoint every K episodes (atomic), replay included
+
+Output folder (``--out``): ``metrics.csv`` (one row per episode), ``checkpoint.pt``
++ ``replay.npz`` (resume state), ``model.pt`` (the deliverable: target weights, config,
+contract, metrics summary; ``torch.load(weights_only=True)``), ``training.png``
+(thesis Figure 6.3 style).
+
+Resume: ``Trainer(..., resume=True)`` restores learner, replay, generators and metrics
+from the last checkpoint and continues with the next episode, so a killed run loses at
+most the episodes since the last checkpoint (``checkpoint_every_episodes``, 1 = only the
+episode in flight).  Each episode's start comes from a seed derived from (run seed,
+stage, episode), so a resumed run plays the same episodes as an uninterrupted one.
+
+Departures from the thesis, all deliberate:
+
+* Transitions of a failed robot (fault profiles) are not stored: it cannot act.
+* The first learner step waits until the memory holds one batch (thesis: unspecified).
+* ``updates_per_step`` and a smaller batch / Adam are runner settings used by the
+  ``fast`` presets; the ``paper`` presets keep 1 update per step, B = 2000, SGD.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from runtime.contract import CONTRACT_V1, Contract, contract_diff
+from runtime.errors import ConfigError
+from runtime.files import atomic_output, atomic_write_text
+from sim_bridge.env import EnvConfig, SwarmEnv
+from sim_bridge.rewards import RewardConfig, thesis_reward
+from sim_bridge.tasks import get_task
+from training.algorithm import DoubleDQN
+from training.config import TrainConfig, config_from_mapping, config_to_dict
+from training.exploration import boltzmann_action, epsilon_greedy_action, linear_temperature
+from training.replay import PrioritizedReplay, linear_beta
+
+__all__ = ["Trainer", "EpisodeMetrics", "METRIC_FIELDS", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "episode_seed"]
+
+log = logging.getLogger(__name__)
+
+#: Bumped when the checkpoint/model layout changes; loaders refuse newer formats.
+CHECKPOINT_FORMAT = 1
+MODEL_FORMAT = 1
+
+METRIC_FIELDS = (
+    "stage", "episode", "robots", "mean_joint_reward", "mean_dt_per_robot", "min_dt_per_robot",
+    "max_dt_per_robot", "steps", "collisions", "end_reason", "temperature", "fault_profile",
+    "mean_loss", "wall_s",
+)
+
+
+@dataclass(frozen=True)
+class EpisodeMetrics:
+    stage: int
+    episode: int
+    robots: int
+    mean_joint_reward: float  # mean over steps of the swarm's summed reward
+    mean_dt_per_robot: float
+    min_dt_per_robot: float
+    max_dt_per_robot: float
+    steps: int
+    collisions: int
+    end_reason: str
+    temperature: float
+    fault_profile: str
+    mean_loss: float
+    wall_s: float
+
+    def row(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def episode_seed(run_seed: int, stage: int, episode: int) -> int:
+    """The environment seed of one episode: independent of everything that ran before it."""
+    return int(np.random.SeedSequence([run_seed, stage, episode]).generate_state(1)[0])
+
+
+class Trainer:
+    """Runs a :class:`TrainConfig` into an output folder; see the module docstring."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        out_dir: str | os.PathLike[str],
+        *,
+        resume: bool = False,
+        force: bool = False,
+        progress: bool = False,
+        contract: Contract = CONTRACT_V1,
+    ) -> None:
+        self.out_dir = Path(out_dir)
+        self.contract = contract
+        self.progress = progress
+        get_task(config.task).validate_robot_count(config.stages[0].robots)
+        for stage in config.stages:
+            get_task(config.task).validate_robot_count(stage.robots)
+        self._prepare_out_dir(config, resume=resume, force=force)
+        if resume:
+            config = self._checkpoint_config(config)
+        self.config = config
+        torch.set_num_threads(config.runner.torch_threads)
+        torch.manual_seed(config.seed)
+        self.algo = DoubleDQN(config.learner, seed=config.seed)
+        root = np.random.SeedSequence(config.seed)
+        replay_seq, explore_seq = root.spawn(2)
+        self.replay = PrioritizedReplay(
+            config.replay.capacity,
+            contract.window_shape,
+            alpha=config.replay.alpha,
+            xi=config.replay.xi,
+            rng=np.random.default_rng(replay_seq),
+        )
+        self.explore_rng = np.random.default_rng(explore_seq)
+        self.metrics: list[EpisodeMetrics] = []
+        self.next_stage = 0
+        self.next_episode = 0
+        self._wall_offset_s = 0.0
+        self._envs: dict[tuple[int, int, str], SwarmEnv] = {}
+        task = get_task(config.task)
+        self.reward_config = RewardConfig(moving_penalty=task.moving_penalty, collision_penalty=task.collision_penalty)
+        if resume:
+            self._load_checkpoint()
+
+    # ---- the loop ----------------------------------------------------------------------------
+    def run(self, *, max_episodes: int | None = None) -> Path | None:
+        """Train to the end (or ``max_episodes`` more episodes); returns model.pt when done."""
+        started = time.monotonic()
+        done_here = 0
+        try:
+            for stage_idx in range(self.next_stage, len(self.config.stages)):
+                stage = self.config.stages[stage_idx]
+                if self.next_episode == 0:
+                    self._begin_stage(stage_idx)
+                bar = self._progress_bar(stage_idx)
+                for episode in range(self.next_episode, stage.episodes):
+                    if max_episodes is not None and done_here >= max_episodes:
+                        return None
+                    row = self._run_episode(stage_idx, episode, started)
+                    self.metrics.append(row)
+                    done_here += 1
+                    self.next_episode = episode + 1
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(reward=f"{row.mean_joint_reward:.2f}", dt_n=f"{row.mean_dt_per_robot:.1f}", end=row.end_reason)
+                    last = episode + 1 == stage.episodes
+                    if last:
+                        self.next_stage, self.next_episode = stage_idx + 1, 0
+                    if last or self.next_episode % self.config.runner.checkpoint_every_episodes == 0:
+                        self.save_checkpoint()
+                if bar is not None:
+                    bar.close()
+        finally:
+            for env in self._envs.values():
+                env.close()
+            self._envs.clear()
+        model = self.save_model()
+        self._write_plot()
+        return model
+
+    def _begin_stage(self, stage_idx: int) -> None:
+        stage = self.config.stages[stage_idx]
+        if stage_idx > 0:
+            # thesis 5.1: stage j starts from the TARGET network of stage j-1
+            self.algo.load_target_into_both({k: v.clone() for k, v in self.algo.target.state_dict().items()})
+        self.algo.set_learning_rate(stage.learning_rate)
+        self.replay.begin_stage()
+        log.info("stage %d: %d robots, %d episodes x %d steps, T_B=%s, lr=%s", stage_idx + 1, stage.robots,
+                 stage.episodes, stage.steps_per_episode, stage.initial_temperature, stage.learning_rate)
+
+    def _env(self, stage_idx: int, profile: str) -> SwarmEnv:
+        stage = self.config.stages[stage_idx]
+        key = (stage.robots, stage.steps_per_episode, profile)
+        if key not in self._envs:
+            self._envs[key] = SwarmEnv(
+                EnvConfig(
+                    task=self.config.task,
+                    n_robots=stage.robots,
+                    max_steps=stage.steps_per_episode,
+                    faults=profile,
+                    end_on_collision=self.config.runner.end_on_collision,
+                ),
+                self.contract,
+            )
+        return self._envs[key]
+
+    def _run_episode(self, stage_idx: int, episode: int, started: float) -> EpisodeMetrics:
+        cfg = self.config
+        stage = cfg.stages[stage_idx]
+        runner = cfg.runner
+        t0 = time.monotonic()
+        temperature = linear_temperature(stage.initial_temperature, episode, stage.episodes)
+        profiles = runner.fault_profiles
+        profile = profiles[int(self.explore_rng.integers(len(profiles)))] if len(profiles) > 1 else profiles[0]
+        env = self._env(stage_idx, profile)
+        obs, info = env.reset(seed=episode_seed(cfg.seed, stage_idx, episode))
+        batch_size = cfg.learner.batch_size
+        warmup = max(batch_size, runner.min_replay_before_learning)
+        rewards_sum, dts, losses, collisions = 0.0, [], [], 0
+        end_reason, steps = "step_limit", 0
+        for t in range(stage.steps_per_episode):
+            q = self.algo.q_values(obs)  # [n, 5]
+            if runner.exploration == "boltzmann":
+                actions = boltzmann_action(q, temperature, self.explore_rng, runner.min_temperature)
+            else:
+                actions = epsilon_greedy_action(q, temperature, self.explore_rng)
+            alive = info["alive"]
+            next_obs, terminated, truncated, info = env.step(actions)
+            reward = thesis_reward(
+                info["discrepancy"], info["discrepancy_prev"], info["discrepancy_only_moved"],
+                info["moved"], info["collided"], self.reward_config,
+            )  # [n]
+            live = np.flatnonzero(alive)
+            self.replay.add_batch(obs[live], actions[live], reward[live], next_obs[live], np.full(live.size, terminated))
+            beta = linear_beta((episode + t / stage.steps_per_episode) / stage.episodes, cfg.replay.beta_start, cfg.replay.beta_end)
+            if len(self.replay) >= warmup:
+                for _ in range(runner.updates_per_step):
+                    batch = self.replay.sample(batch_size, beta)
+                    stats = self.algo.update(batch)
+                    self.replay.update_priorities(batch.indices, stats["td_errors"])
+                    losses.append(stats["loss"])
+            rewards_sum += float(reward[live].sum())
+            dts.append(info["discrepancy_per_robot"])
+            collisions += int(info["collided"].sum() > 0)
+            obs = next_obs
+            steps = t + 1
+            if terminated or truncated:
+                end_reason = info["end_reason"]
+                break
+        return EpisodeMetrics(
+            stage=stage_idx + 1,
+            episode=episode + 1,
+            robots=stage.robots,
+            mean_joint_reward=rewards_sum / max(steps, 1),
+            mean_dt_per_robot=float(np.mean(dts)),
+            min_dt_per_robot=float(np.min(dts)),
+            max_dt_per_robot=float(np.max(dts)),
+            steps=steps,
+            collisions=collisions,
+            end_reason=end_reason,
+            temperature=temperature,
+            fault_profile=profile,
+            mean_loss=float(np.mean(losses)) if losses else float("nan"),
+            wall_s=self._wall_offset_s + (time.monotonic() - started),
+        )
+
+    # ---- files -------------------------------------------------------------------------------
+    def _prepare_out_dir(self, config: TrainConfig, *, resume: bool, force: bool) -> None:
+        out = self.out_dir
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"--out {out} is a file; give a folder")
+        markers = [p for p in ("checkpoint.pt", "model.pt", "metrics.csv") if (out / p).exists()]
+        if resume:
+            if not (out / "checkpoint.pt").exists():
+                raise ConfigError(f"--resume: {out} holds no checkpoint.pt to resume from")
+            return
+        if markers and not force:
+            raise ConfigError(
+                f"{out} already holds a training run ({', '.join(markers)}); use --resume to continue it "
+                "or --force to overwrite it"
+            )
+        if not out.parent.exists():
+            raise ConfigError(f"cannot create {out}: folder {out.parent} does not exist")
+        out.mkdir(exist_ok=True)
+        for name in ("checkpoint.pt", "replay.npz", "model.pt", "metrics.csv", "training.png"):
+            (out / name).unlink(missing_ok=True)
+
+    def _checkpoint_config(self, requested: TrainConfig) -> TrainConfig:
+        state = _load_torch(self.out_dir / "checkpoint.pt")
+        saved = config_from_mapping(json.loads(state["config_json"]), preset=state.get("preset", "custom"))
+        if saved.task != requested.task:
+            raise ConfigError(f"--resume: {self.out_dir} holds a {saved.task!r} run, not {requested.task!r}")
+        if state.get("contract_fingerprint") != self.contract.fingerprint():
+            fields = contract_diff(self.contract.to_dict(), json.loads(state.get("contract_json", "{}")))
+            raise ConfigError(f"--resume: the checkpoint was made with another contract (fields differ: {', '.join(fields)})")
+        if config_to_dict(saved) != config_to_dict(dataclasses.replace(requested, preset=saved.preset)):
+            log.warning("--resume: continuing with the checkpoint's own config, not the one given")
+        return saved
+
+    def save_checkpoint(self) -> None:
+        """Replay first, then the checkpoint that names it: a crash between leaves the old pair valid."""
+        generation = len(self.metrics)
+        replay_name = f"replay-{generation:06d}.npz"
+        with atomic_output(self.out_dir / replay_name) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, **self.replay.state_dict())
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "kind": "swarm-train-checkpoint",
+            "task": self.config.task,
+            "preset": self.config.preset,
+            "config_json": json.dumps(config_to_dict(self.config)),
+            "contract_fingerprint": self.contract.fingerprint(),
+            "contract_json": self.contract.to_json(),
+            "learner": self.algo.state_dict(),
+            "explore_rng": json.dumps(self.explore_rng.bit_generator.state),
+            "replay_file": replay_name,
+            "next_stage": self.next_stage,
+            "next_episode": self.next_episode,
+            "metrics_csv": _metrics_csv(self.metrics),
+        }
+        with atomic_output(self.out_dir / "checkpoint.pt") as tmp:
+            torch.save(state, tmp)
+        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics))
+        for old in self.out_dir.glob("replay-*.npz"):
+            if old.name != replay_name:
+                old.unlink(missing_ok=True)
+
+    def _load_checkpoint(self) -> None:
+        state = _load_torch(self.out_dir / "checkpoint.pt")
+        self.algo.load_state_dict(state["learner"])
+        with np.load(self.out_dir / state["replay_file"], allow_pickle=False) as arrays:
+            self.replay.load_state_dict(dict(arrays))
+        self.explore_rng.bit_generator.state = json.loads(state["explore_rng"])
+        self.next_stage = int(state["next_stage"])
+        self.next_episode = int(state["next_episode"])
+        self.metrics = _metrics_from_csv(state["metrics_csv"])
+        if self.metrics:
+            self._wall_offset_s = self.metrics[-1].wall_s
+        log.info("resumed %s at stage %d episode %d", self.out_dir, self.next_stage + 1, self.next_episode + 1)
+
+    def save_model(self) -> Path:
+        """model.pt: the deployable target network plus everything needed to trust it."""
+        state = {
+            "format": MODEL_FORMAT,
+            "kind": "swarm-model",
+            "task": self.config.task,
+            "preset": self.config.preset,
+            "seed": self.config.seed,
+            "config_json": json.dumps(config_to_dict(self.config)),
+            "network_json": json.dumps(dataclasses.asdict(self.config.learner.network)),
+            "contract_fingerprint": self.contract.fingerprint(),
+            "contract_json": self.contract.to_json(),
+            "weights": {k: v.clone() for k, v in self.algo.target.state_dict().items()},
+            "metrics_summary_json": json.dumps(summarise(self.metrics)),
+        }
+        path = self.out_dir / "model.pt"
+        with atomic_output(path) as tmp:
+            torch.save(state, tmp)
+        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics))
+        return path
+
+    def _write_plot(self) -> None:
+        from training.plots import training_figure
+
+        try:
+            training_figure(self.metrics, self.out_dir / "training.png", title=f"{self.config.task} ({self.config.preset})")
+        except Exception as exc:  # a plot must never lose a finished model
+            log.warning("could not write training.png: %s", exc)
+
+    def _progress_bar(self, stage_idx: int):
+        if not self.progress:
+            return None
+        from tqdm import tqdm
+
+        stage = self.config.stages[stage_idx]
+        return tqdm(total=stage.episodes, initial=self.next_episode, desc=f"stage {stage_idx + 1} ({stage.robots} robots)", unit="ep")
+
+
+def summarise(metrics: list[EpisodeMetrics]) -> dict[str, Any]:
+    if not metrics:
+        return {"episodes": 0}
+    last = [m for m in metrics if m.stage == metrics[-1].stage][-10:]
+    return {
+        "episodes": len(metrics),
+        "wall_s": metrics[-1].wall_s,
+        "final_stage": metrics[-1].stage,
+        "last10_mean_joint_reward": float(np.mean([m.mean_joint_reward for m in last])),
+        "last10_mean_dt_per_robot": float(np.mean([m.mean_dt_per_robot for m in last])),
+        "last10_min_dt_per_robot": float(np.mean([m.min_dt_per_robot for m in last])),
+        "collision_episodes": int(sum(m.collisions > 0 for m in metrics)),
+    }
+
+
+def _metrics_csv(metrics: list[EpisodeMetrics]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=METRIC_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    for m in metrics:
+        writer.writerow(m.row())
+    return buf.getvalue()
+
+
+def _metrics_from_csv(text: str) -> list[EpisodeMetrics]:
+    out = []
+    types = {f.name: f.type for f in dataclasses.fields(EpisodeMetrics)}
+    for row in csv.DictReader(io.StringIO(text)):
+        kwargs = {}
+        for k, v in row.items():
+            kind = types[k]
+            kwargs[k] = int(v) if kind == "int" else float(v) if kind == "float" else v
+        out.append(EpisodeMetrics(**kwargs))
+    return out
+
+
+def _load_torch(path: Path) -> dict[str, Any]:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise ConfigError(f"{path} does not exist") from None
+    except Exception as exc:
+        raise ConfigError(f"{path} is not a readable swarm checkpoint ({type(exc).__name__})") from None
