@@ -61,6 +61,7 @@ class EnvConfig:
     end_on_collision: bool = True
     diverged_per_robot: float = 150.0  # D_T > 150 n ends the episode (thesis 6.1)
     completed_total: float = 1.0  # D_T < 1 ends the episode
+    # None: TwinConfig(n_robots, start_spread_factor=the task's own), see TaskSpec
     twin: TwinConfig | None = field(default=None)
 
     def __post_init__(self) -> None:
@@ -81,7 +82,11 @@ class SwarmEnv:
         profile = config.faults if isinstance(config.faults, FaultProfile) else load_fault_profile(config.faults)
         self.fault_profile = profile
         n = config.n_robots
-        twin_config = config.twin if config.twin is not None else TwinConfig(n_robots=n)
+        twin_config = (
+            config.twin
+            if config.twin is not None
+            else TwinConfig(n_robots=n, start_spread_factor=self.task.start_spread_factor)
+        )
         if twin_config.n_robots != n:
             raise ConfigError(f"twin config has n_robots={twin_config.n_robots} but the environment has {n}")
         self.twin = Twin(twin_config, contract=contract)

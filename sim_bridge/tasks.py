@@ -702,6 +702,11 @@ class TaskSpec:
         robot_count_check: optional ``check(n) -> reason or None`` for counts beyond
             ``min_robots`` (e.g. the square lattice refuses primes).
         description: one line for listings.
+        start_spread_factor: the random start's scale, ``max pairwise distance <= factor * d_r * n``
+            (thesis 6.1: 3).  The square lattice uses 1.5: at 3 its discrepancy from a random start
+            (D_T/n 109-566 for n = 4..9) is far above the thesis' own initial values (37-42) and above
+            its failure limit D_T > 150 n, so every episode would end at the first tick; at 1.5 the
+            initial D_T/n is 30-69, close to the thesis' columns.  Still within the thesis' bound.
     """
 
     name: str
@@ -714,6 +719,7 @@ class TaskSpec:
     batched: bool = False
     robot_count_check: RobotCountCheck | None = None
     description: str = ""
+    start_spread_factor: float = 3.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not self.name.isidentifier():
@@ -869,7 +875,7 @@ def _builtin_specs() -> tuple[TaskSpec, ...]:
         TaskSpec(
             "square_lattice", square_lattice_discrepancy, SquareLatticeParams(), collision_penalty=5.0, min_robots=4,
             only_moved_fn=square_lattice_only_moved, batched=True, robot_count_check=_square_count_reason,
-            description="form a lattice of squares of side l (eqs. 5.7-5.13)",
+            description="form a lattice of squares of side l (eqs. 5.7-5.13)", start_spread_factor=1.5,
         ),
         TaskSpec(
             "aggregation", aggregation_discrepancy, AggregationParams(), collision_penalty=30.0, min_robots=2,

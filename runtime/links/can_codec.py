@@ -49,7 +49,6 @@ from runtime.messages import (
     NeighbourState,
     Record,
     Role,
-    RobotStatus,
     SensorFrame,
     WheelCommand,
 )
@@ -518,7 +517,8 @@ class SequenceTracker:
             raise RejectedFrame(f"{MsgType(msg_type).name} from robot {source}: duplicate link sequence {link_seq}")
         if step >= _SEQ_MODULUS - self.stale_window:
             raise RejectedFrame(
-                f"{MsgType(msg_type).name} from robot {source}: link sequence {link_seq} is behind {last} (late or replayed)"
+                f"{MsgType(msg_type).name} from robot {source}: link sequence {link_seq} "
+                f"is behind {last} (late or replayed)"
             )
         self._last[key] = link_seq
         if step > _SEQ_MODULUS // 2:

@@ -283,7 +283,8 @@ class CanLink(Link):
         opts = self.options
         source = opts.robot_id if isinstance(record, WheelCommand) else None
         header = codec.header_for(record, source)
-        body = codec.encode_body(record, self._next_link_seq((int(header.msg_type), header.source)), header, opts.contract)
+        link_seq = self._next_link_seq((int(header.msg_type), header.source))
+        body = codec.encode_body(record, link_seq, header, opts.contract)
         for frame in codec.split_body(header, body, opts.fd):
             message = can.Message(
                 arbitration_id=frame.can_id,
@@ -310,7 +311,8 @@ class CanLink(Link):
                     raise LinkError(f"{self.address}: CAN send failed ({_describe(exc)})") from exc
                 if attempt == opts.send_retries:
                     raise LinkBusy(
-                        f"{self.address}: transmit buffer still full after {opts.send_retries} retries ({_describe(exc)})"
+                        f"{self.address}: transmit buffer still full after {opts.send_retries} retries "
+                        f"({_describe(exc)})"
                     ) from exc
                 time.sleep(opts.send_backoff_s * (2**attempt))
 

@@ -441,7 +441,9 @@ class MavlinkCodec:
         self._rx_seq: dict[tuple[int, int], int] = {}
         self._pending: dict[tuple[int, int], _PendingFrame] = {}
         self._buf = bytearray()
-        #: frames of the last :meth:`feed` that passed CRC, signature and parsing (records or not)
+        #: frames of the last :meth:`feed` that passed CRC, signature and parsing (records or
+        #: not) and come from a sender this end may answer: for firmware and runtime, its own
+        #: robot; for the other roles, anyone.  A ``udpin`` link learns its peer from these.
         self.last_feed_verified = 0
         self._max_cm = int(round(contract.range_max_m * 100.0))
         self._min_cm = int(round(contract.range_min_m * 100.0))
@@ -640,11 +642,7 @@ class MavlinkCodec:
             return out
         self._buf += data
         used = self._split(self._buf, out, final=False)
-        del self._buf[:used]
-        # a frame is at most 280 bytes: a longer undecodable tail is junk
-        if len(self._buf) > 512:
-            out.append(MalformedFrame(f"{len(self._buf)} bytes that are no valid MAVLink frame"))
-            self._buf.clear()
+        del self._buf[:used]  # what is left is the start of one frame (at most 279 bytes)
         return out
 
     def decode(self, frame: bytes | bytearray) -> Record | None:
@@ -762,7 +760,8 @@ class MavlinkCodec:
         if self._verifier is not None:
             self._verifier.verify(frame, sysid, compid)
         msg = self._parse(frame)
-        self.last_feed_verified += 1
+        if self.role in (LinkRole.BRIDGE, LinkRole.NEIGHBOUR) or sysid == self.robot_id:
+            self.last_feed_verified += 1
         if self._is_echo(sysid, compid):
             self.counters.echoes += 1
             return None

@@ -71,6 +71,14 @@ ADDRESS_FORMS = (
 _KINDS = ("udpin", "udpout", "udpbcast", "mcast", "serial")
 _MAX_DATAGRAM = 65535
 _SEND_BACKOFF_S = (0.001, 0.002, 0.004)
+#: datagrams read after a recv deadline before giving up (a flood must not stall the caller)
+_LATE_READS = 64
+#: longest single wait inside recv, so a link closed by another thread is noticed
+_WAIT_SLICE_S = 0.25
+_OPTIONS = (
+    "robot_id", "role", "signing_key", "signing_key_file", "signing_link_id", "signing_max_future_s",
+    "interface", "contract", "accept", "clock",
+)
 
 
 @dataclass(frozen=True)
@@ -129,7 +137,10 @@ class MavlinkLink(Link):
         contract: Contract = CONTRACT_V1,
         accept: Callable[[Record], bool] | None = None,
         clock: Callable[[], float] = time.time,
+        **unknown: Any,
     ) -> None:
+        if unknown:
+            raise ConfigError(f"unknown MAVLink link option(s) {', '.join(sorted(unknown))}; valid: {', '.join(_OPTIONS)}")
         super().__init__(address, accept=accept)
         self.parsed_address = parse_mavlink_address(address)
         key = load_signing_key(signing_key, signing_key_file)
@@ -290,6 +301,7 @@ class MavlinkLink(Link):
 
     def _recv_record(self, timeout_s: float | None) -> Record | None:
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        late = 0
         while True:
             while self._queue:
                 item = self._queue.popleft()
@@ -299,11 +311,17 @@ class MavlinkLink(Link):
                 if isinstance(item, (MalformedFrame, RejectedFrame)):
                     raise item
                 return item
-            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
-            if not self._read_into_queue(remaining):
+            remaining = _WAIT_SLICE_S if deadline is None else max(0.0, deadline - time.monotonic())
+            got = self._read_into_queue(min(remaining, _WAIT_SLICE_S))
+            if self._closed:
                 return None
+            if deadline is not None and time.monotonic() >= deadline:
+                # past the deadline, keep reading what is already waiting, but not forever
+                late += 1
+                if not got or late > _LATE_READS:
+                    return None
 
-    def _read_into_queue(self, timeout_s: float | None) -> bool:
+    def _read_into_queue(self, timeout_s: float) -> bool:
         """Wait at most ``timeout_s`` for bytes and decode them; False on timeout or close."""
         if self._closed:
             return False
@@ -313,10 +331,10 @@ class MavlinkLink(Link):
         assert sock is not None
         try:
             ready, _, _ = select.select([sock], [], [], timeout_s)
-        except (OSError, ValueError):
+        except (OSError, ValueError) as exc:
             if self._closed:
                 return False
-            raise
+            raise LinkError(f"{self.address}: waiting for data failed: {exc}") from None
         if not ready:
             return False
         try:
@@ -335,7 +353,7 @@ class MavlinkLink(Link):
         self._queue.extend(items)
         return True
 
-    def _read_serial(self, timeout_s: float | None) -> bool:
+    def _read_serial(self, timeout_s: float) -> bool:
         ser = self._serial
         try:
             ser.timeout = timeout_s

@@ -112,7 +112,9 @@ def test_distances_on_the_contract_grid_travel_exactly() -> None:
 def test_the_policy_sees_the_same_readings_before_and_after_the_link(distances) -> None:
     sent = NeighbourState(1, 0, 0.0, (0.0, 0.0, 0.0), distances)
     received = codec.quantise(sent)
-    np.testing.assert_array_equal(readings_from_distances(received.readings_m), readings_from_distances(sent.readings_m))
+    np.testing.assert_array_equal(
+        readings_from_distances(received.readings_m), readings_from_distances(sent.readings_m)
+    )
 
 
 def test_a_yaw_at_the_limit_stays_within_it_after_float32_rounding() -> None:

@@ -81,7 +81,7 @@ def test_opening_failures_are_one_line_link_errors(address, words) -> None:
     ],
 )
 def test_bad_options_are_config_errors(options, words) -> None:
-    with pytest.raises(ConfigError, match=None) as caught:
+    with pytest.raises(ConfigError) as caught:
         open_link(channel(), **options)
     assert words in str(caught.value)
 

@@ -18,6 +18,7 @@ import socket
 import struct
 import sys
 import termios
+import threading
 import tty
 import types
 from typing import Any
@@ -30,7 +31,7 @@ from pymavlink.dialects.v20 import common
 
 from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError, UnknownNameError
-from runtime.links import LinkError, RejectedFrame, open_link
+from runtime.links import LinkClosedError, LinkError, RejectedFrame, open_link
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_codec import (
     COMPONENT_FIRMWARE,
@@ -194,6 +195,19 @@ def test_multicast_links_hear_each_other_but_not_themselves() -> None:
         b.close()
 
 
+def test_broadcast_links_hear_each_other() -> None:
+    address = f"mavlink:udpbcast:127.255.255.255:{free_udp_port()}"
+    a = open_link(address, robot_id=ROBOT, role="neighbour")
+    b = open_link(address, robot_id=4, role="neighbour")
+    try:
+        a.send(NeighbourState(ROBOT, 1, 1.0, (1.0, 2.0, 3.0), (0.1,) * 8))
+        assert b.recv(2.0) == NeighbourState(ROBOT, 1, 1.0, (1.0, 2.0, 3.0), (0.1,) * 8)
+        assert a.recv(0.1) is None and a.counters.echoes == 1
+    finally:
+        a.close()
+        b.close()
+
+
 @settings(max_examples=150, deadline=None)
 @given(
     seq=st.integers(0, 2**32 - 1),
@@ -319,6 +333,19 @@ def test_options_are_checked() -> None:
         open_link("mavlink:udpin:127.0.0.1:0", role="runtime")
     with pytest.raises(ConfigError, match="role must be one of: runtime, firmware, bridge, neighbour"):
         open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="pilot")
+    with pytest.raises(ConfigError, match=r"unknown MAVLink link option\(s\) fd; valid: robot_id, role"):
+        open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, fd=True)
+
+
+def test_closing_a_link_wakes_a_receiver_blocked_without_timeout() -> None:
+    link = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT)
+    closer = threading.Timer(0.1, link.close)
+    closer.start()
+    try:
+        with pytest.raises(LinkClosedError):
+            link.recv(None)
+    finally:
+        closer.join()
 
 
 def test_udpin_sends_nothing_before_it_heard_a_peer_and_ignores_junk_senders() -> None:

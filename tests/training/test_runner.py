@@ -1,0 +1,197 @@
+"""swarm-train: smoke runs per task, resume, outputs, bad input."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from runtime.errors import ConfigError, UnknownNameError
+from training.cli import train_main
+from training.config import (
+    ReplayConfig,
+    RunnerConfig,
+    StageConfig,
+    TrainConfig,
+    config_from_mapping,
+    config_to_dict,
+    load_preset,
+    preset_names,
+)
+from training.algorithm import DQNConfig
+from training.runner import METRIC_FIELDS, Trainer
+
+TASK_SIZES = {"dispersion": (2, 3), "square_lattice": (4, 6), "aggregation": (2, 3), "chain": (3, 4)}
+
+
+def tiny_config(task: str = "dispersion", *, episodes: int = 2, steps: int = 12, checkpoint_every: int = 1) -> TrainConfig:
+    small, big = TASK_SIZES[task]
+    return TrainConfig(
+        task=task,
+        seed=3,
+        stages=(
+            StageConfig(robots=small, episodes=episodes, steps_per_episode=steps, initial_temperature=2.0, learning_rate=1e-3),
+            StageConfig(robots=big, episodes=episodes, steps_per_episode=steps, initial_temperature=1.0, learning_rate=5e-4),
+        ),
+        learner=DQNConfig(batch_size=16, optimizer="adam"),
+        replay=ReplayConfig(capacity=2000),
+        runner=RunnerConfig(checkpoint_every_episodes=checkpoint_every, end_on_collision=False),
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", sorted(TASK_SIZES))
+def test_smoke_run_writes_metrics_model_and_plot(task, tmp_path):
+    out = tmp_path / task
+    trainer = Trainer(tiny_config(task), out)
+    model_path = trainer.run()
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    assert len(rows) == 4 and list(rows[0]) == list(METRIC_FIELDS)
+    assert [int(r["stage"]) for r in rows] == [1, 1, 2, 2]
+    assert all(r["end_reason"] in ("completed", "diverged", "collision", "step_limit") for r in rows)
+    state = torch.load(model_path, weights_only=True)
+    assert state["task"] == task and state["kind"] == "swarm-model"
+    assert "lstm.weight_ih_l0" in "".join(state["weights"])
+    assert (out / "training.png").stat().st_size > 10_000
+
+
+def test_stage_starts_from_previous_target_and_keeps_the_replay(tmp_path):
+    trainer = Trainer(tiny_config(episodes=2), tmp_path / "run")
+    trainer.run(max_episodes=2)  # end of stage 1
+    stored = len(trainer.replay)
+    target = {k: v.clone() for k, v in trainer.algo.target.state_dict().items()}
+    trainer._begin_stage(1)
+    for k, v in trainer.algo.online.state_dict().items():
+        assert torch.equal(v, target[k])
+    assert len(trainer.replay) == stored > 0
+    assert trainer.algo.learning_rate == 5e-4
+
+
+def _rows_without_wall(path: Path) -> list[dict]:
+    rows = list(csv.DictReader(path.open()))
+    for r in rows:
+        r.pop("wall_s")
+    return rows
+
+
+@pytest.mark.slow
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path):
+    full = Trainer(tiny_config(episodes=3), tmp_path / "full")
+    full.run()
+    part = Trainer(tiny_config(episodes=3), tmp_path / "part")
+    assert part.run(max_episodes=2) is None  # stops after a checkpoint
+    resumed = Trainer(tiny_config(episodes=3), tmp_path / "part", resume=True)
+    assert resumed.next_episode == 2
+    resumed.run()
+    assert _rows_without_wall(tmp_path / "full" / "metrics.csv") == _rows_without_wall(tmp_path / "part" / "metrics.csv")
+    a = torch.load(tmp_path / "full" / "model.pt", weights_only=True)["weights"]
+    b = torch.load(tmp_path / "part" / "model.pt", weights_only=True)["weights"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+def test_resume_after_kill_9_loses_at_most_the_episode_in_flight(tmp_path):
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(
+        "\n".join(
+            [
+                'task = "dispersion"', "seed = 1",
+                "[[stages]]", "robots = 3", "episodes = 40", "steps_per_episode = 30",
+                "initial_temperature = 1.0", "learning_rate = 0.001",
+                "[learner]", "batch_size = 32", 'optimizer = "adam"',
+                "[replay]", "capacity = 20000",
+                "[runner]", "checkpoint_every_episodes = 1",
+            ]
+        )
+    )
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "training.cli", "--config", str(cfg), "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            if (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) >= 4:
+                break
+            time.sleep(0.2)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    done_before = len((out / "metrics.csv").read_text().splitlines()) - 1
+    resumed = Trainer(config_from_mapping(__import__("tomllib").loads(cfg.read_text())), out, resume=True)
+    assert resumed.next_episode >= done_before >= 3  # the checkpoint is at most one episode behind
+    assert resumed.run(max_episodes=1) is None
+    assert len(resumed.metrics) == resumed.next_episode
+
+
+def test_output_folder_holding_a_run_is_refused_without_resume_or_force(tmp_path):
+    out = tmp_path / "run"
+    Trainer(tiny_config(episodes=1), out).run(max_episodes=1)
+    with pytest.raises(ConfigError, match="already holds a training run.*--resume.*--force"):
+        Trainer(tiny_config(episodes=1), out)
+    Trainer(tiny_config(episodes=1), out, force=True)  # allowed
+
+
+def test_resume_of_another_task_is_refused(tmp_path):
+    out = tmp_path / "run"
+    Trainer(tiny_config("dispersion", episodes=1), out).run(max_episodes=1)
+    with pytest.raises(ConfigError, match="holds a 'dispersion' run, not 'chain'"):
+        Trainer(tiny_config("chain", episodes=1), out, resume=True)
+
+
+def test_presets_exist_for_every_task_and_load():
+    assert set(preset_names()) >= {"paper", "fast"}
+    for preset in ("paper", "fast"):
+        for task in TASK_SIZES:
+            cfg = load_preset(preset, task)
+            assert cfg.task == task and cfg.stages
+    paper = load_preset("paper", "dispersion")
+    assert [(s.robots, s.episodes, s.steps_per_episode) for s in paper.stages] == [(3, 100, 200), (5, 70, 300), (7, 50, 400)]
+    assert paper.learner.batch_size == 2000 and paper.learner.optimizer == "sgd"
+    assert load_preset("paper", "chain").stages[2].learning_rate == 8e-4  # the table's 8e-3, read as a typo
+
+
+def test_config_round_trips_through_a_mapping():
+    cfg = load_preset("fast", "chain")
+    again = config_from_mapping(config_to_dict(cfg), preset="fast")
+    assert again == cfg
+
+
+def test_bad_presets_tasks_and_keys_are_named():
+    with pytest.raises(UnknownNameError, match="valid presets: .*fast.*paper"):
+        load_preset("quick", "dispersion")
+    with pytest.raises(UnknownNameError, match="valid tasks: aggregation, chain, dispersion, square_lattice"):
+        load_preset("fast", "flocking")
+    data = config_to_dict(load_preset("fast", "dispersion"))
+    data["learner"]["batch_sise"] = 10
+    with pytest.raises(ConfigError, match="'batch_sise'.*did you mean 'batch_size'"):
+        config_from_mapping(data)
+    data = config_to_dict(load_preset("fast", "dispersion"))
+    data["stages"][0]["robot"] = 3
+    with pytest.raises(ConfigError, match="'robot'.*'robots'"):
+        config_from_mapping(data)
+
+
+def test_cli_reports_bad_input_in_one_line(tmp_path, capsys):
+    assert train_main(["--task", "flocking", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown task 'flocking'" in err[0]
+    assert train_main(["--task", "dispersion", "--preset", "nope", "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    assert "valid presets" in capsys.readouterr().err
+
+
+def test_square_lattice_refuses_an_unusable_stage_size(tmp_path):
+    cfg = dataclasses.replace(
+        tiny_config("square_lattice"),
+        stages=(StageConfig(robots=7, episodes=1, steps_per_episode=5, initial_temperature=1.0, learning_rate=1e-3),),
+    )
+    with pytest.raises(ConfigError, match="7"):
+        Trainer(cfg, tmp_path / "sq")
