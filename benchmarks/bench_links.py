@@ -390,5 +390,17 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ok else 1
 
 
+# ---- MAVLink section (the figures are computed in benchmarks/bench_links_mavlink.py) ----------
+def bench_mavlink(args: argparse.Namespace) -> bool:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_links_mavlink import run_mavlink_benchmarks
+
+    print("\n=== MAVLink 2 (pymavlink; runtime/links/mavlink_codec.py, mavlink_link.py) ===")
+    return run_mavlink_benchmarks(fuzz_inputs=args.fuzz, seed=args.seed)
+
+
+SECTIONS["mavlink"] = bench_mavlink
+
+
 if __name__ == "__main__":
     sys.exit(main())

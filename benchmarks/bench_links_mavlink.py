@@ -1,5 +1,8 @@
 """MAVLink 2 link codec: encode/decode time per record type (signed and unsigned), and a decoder fuzz run.
 
+The MAVLink section of ``benchmarks/bench_links.py`` (``--only mavlink``) runs this; it
+also runs on its own.
+
 Encode is ``MavlinkCodec.encode(record)`` (one datagram: every frame of the record,
 signed when a key is set); decode is ``MavlinkCodec.decode(datagram)`` on a receiver of
 the matching role (framing, CRC, signature and replay checks, pymavlink field decoding,
@@ -22,13 +25,17 @@ import math
 import platform
 import random
 import struct
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
-from runtime.links.base import MalformedFrame, RejectedFrame
-from runtime.links.dialect import swarm as dialect
-from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap, SigningConfig, signing_timestamp
-from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from runtime.links.base import MalformedFrame, RejectedFrame  # noqa: E402
+from runtime.links.dialect import swarm as dialect  # noqa: E402
+from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap, SigningConfig, signing_timestamp  # noqa: E402
+from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand  # noqa: E402
 
 ROBOT = 3
 KEY = hashlib.sha256(b"swarm-deploy benchmark key").digest()
@@ -43,7 +50,9 @@ def _records(seq: int) -> dict[str, tuple[str, str, Any]]:
             SensorFrame(ROBOT, seq, seq * 0.2, (0.1, math.inf, 0.0, 0.5, 0.2, 0.3, 0.04, 0.45), (1.0, -2.0, 0.5)),
         ),
         "WheelCommand": ("runtime", "firmware", WheelCommand(ROBOT, seq, 0.04, -1.0, action=4)),
-        "NeighbourState": ("neighbour", "neighbour", NeighbourState(ROBOT, seq, seq * 0.2, (0.1, 0.2, 0.3), (0.2,) * 8)),
+        "NeighbourState": (
+            "neighbour", "neighbour", NeighbourState(ROBOT, seq, seq * 0.2, (0.1, 0.2, 0.3), (0.2,) * 8)
+        ),
         "Heartbeat": ("firmware", "runtime", Heartbeat(ROBOT, seq, Role.FIRMWARE, RobotStatus.OK)),
     }
 
@@ -138,6 +147,7 @@ def fuzz_mavlink_decoder(inputs: int, seed: int) -> dict[str, Any]:
             key = rng.choice((None, KEY))
             data = b"".join(_well_framed(rng, key) for _ in range(rng.randint(1, 4)))
             counts["input: well-framed random payload"] += 1
+        started = time.perf_counter()
         for receiver in receivers:
             try:
                 items = receiver.feed(data)
@@ -153,6 +163,8 @@ def fuzz_mavlink_decoder(inputs: int, seed: int) -> dict[str, Any]:
                     counts["out: sequence gap"] += 1
                 else:
                     counts[f"out: {type(item).__name__}"] += 1
+        if time.perf_counter() - started > 1.0:
+            counts["hang: input taking over 1 s"] += 1
     elapsed = time.perf_counter() - t0
     internal = sum(r.counters.internal_errors for r in receivers)
     counts["crash: decoder errors caught by the safety net"] += internal
@@ -161,12 +173,13 @@ def fuzz_mavlink_decoder(inputs: int, seed: int) -> dict[str, Any]:
         "receivers": len(receivers),
         "seconds": elapsed,
         "crashes": sum(v for k, v in counts.items() if k.startswith("crash")),
+        "hangs": counts["hang: input taking over 1 s"],
         "counts": dict(sorted(counts.items())),
     }
 
 
-def run_mavlink_benchmarks(repeats: int = 2000, fuzz_inputs: int = 100_000, seed: int = 1) -> None:
-    """The MAVLink section: prints the codec table and the fuzz counts."""
+def run_mavlink_benchmarks(repeats: int = 2000, fuzz_inputs: int = 100_000, seed: int = 1) -> bool:
+    """The MAVLink section: prints the codec table and the fuzz counts; False if the fuzz found a crash or hang."""
     print(f"MAVLink 2 codec ({platform.python_implementation()} {platform.python_version()}, {repeats} records each)")
     print(f"{'record':<16}{'signed':<8}{'frames':>7}{'bytes':>7}{'encode us':>11}{'decode us':>11}")
     for row in bench_mavlink_codec(repeats):
@@ -177,10 +190,11 @@ def run_mavlink_benchmarks(repeats: int = 2000, fuzz_inputs: int = 100_000, seed
     result = fuzz_mavlink_decoder(fuzz_inputs, seed)
     print(
         f"\nMAVLink decoder fuzz: {result['inputs']} inputs x {result['receivers']} receivers "
-        f"in {result['seconds']:.1f} s, crashes: {result['crashes']}"
+        f"in {result['seconds']:.1f} s, crashes: {result['crashes']}, hangs: {result['hangs']}"
     )
     for name, value in result["counts"].items():
         print(f"  {name:<50}{value:>10}")
+    return result["crashes"] == 0 and result["hangs"] == 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -189,8 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fuzz", type=int, default=100_000, help="fuzz inputs (>= 100000 for the report)")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args(argv)
-    run_mavlink_benchmarks(args.repeats, args.fuzz, args.seed)
-    return 0
+    return 0 if run_mavlink_benchmarks(args.repeats, args.fuzz, args.seed) else 1
 
 
 if __name__ == "__main__":

@@ -204,7 +204,6 @@ _PART_POSITION = dialect.SWARM_FRAME_PART_LOCAL_POSITION_NED
 _PART_ATTITUDE = dialect.SWARM_FRAME_PART_ATTITUDE
 _PARTS_ALL = _PART_DISTANCE_ALL | _PART_POSITION | _PART_ATTITUDE
 _FLAG_POSE_VALID = dialect.SWARM_FRAME_FLAGS_POSE_VALID
-_UINT16_MAX = 0xFFFF
 _UINT32_LIMIT = 1 << 32
 
 
@@ -218,7 +217,9 @@ def signing_timestamp(unix_time_s: float) -> int:
     return max(0, int((unix_time_s - MAVLINK_EPOCH_UNIX_S) * _TIMESTAMP_UNITS_PER_S))
 
 
-def load_signing_key(signing_key: bytes | bytearray | None = None, signing_key_file: str | Path | None = None) -> bytes | None:
+def load_signing_key(
+    signing_key: bytes | bytearray | None = None, signing_key_file: str | Path | None = None
+) -> bytes | None:
     """The 32-byte secret key from ``signing_key`` or ``signing_key_file`` (not both).
 
     A key file holds either the 32 raw bytes or 64 hexadecimal digits (whitespace ignored).
@@ -371,7 +372,9 @@ class _Verifier:
         last = self.streams.get(stream)
         if last is not None:
             if timestamp <= last:
-                raise RejectedFrame(f"replayed or reordered frame from system {system_id} (timestamp {timestamp} <= {last})")
+                raise RejectedFrame(
+                    f"replayed or reordered frame from system {system_id} (timestamp {timestamp} <= {last})"
+                )
         elif self._max_new_age is not None and timestamp < now - self._max_new_age:
             raise RejectedFrame(
                 f"first signed frame of stream {stream} is {(now - timestamp) / _TIMESTAMP_UNITS_PER_S:.1f} s old"
@@ -475,7 +478,10 @@ class MavlinkCodec:
         elif isinstance(record, Heartbeat):
             messages = [self._heartbeat_message(record)]
         else:
-            raise MessageError(f"no MAVLink mapping for {type(record).__name__}; records: SensorFrame, WheelCommand, NeighbourState, Heartbeat")
+            raise MessageError(
+                f"no MAVLink mapping for {type(record).__name__}; records: "
+                "SensorFrame, WheelCommand, NeighbourState, Heartbeat"
+            )
         return b"".join(self._frame(msg, sysid) for msg in messages)
 
     def quantise(self, record: Record) -> Record:
@@ -532,7 +538,8 @@ class MavlinkCodec:
     def _time_ms(self, time_s: float) -> int:
         ms = round(time_s * 1000.0)
         if not 0 <= ms < _UINT32_LIMIT:
-            raise MessageError(f"time_s must be in 0..{(_UINT32_LIMIT - 1) / 1000.0} s on MAVLink (uint32 ms); got {time_s!r}")
+            limit = (_UINT32_LIMIT - 1) / 1000.0
+            raise MessageError(f"time_s must be in 0..{limit} s on MAVLink (uint32 ms); got {time_s!r}")
         return ms
 
     def _now_ms(self) -> int:
@@ -545,10 +552,10 @@ class MavlinkCodec:
             cm = np.where(np.isfinite(q), np.round(q * 100.0), nothing)
         return [int(c) for c in np.minimum(cm, nothing)]
 
-    def _readings_m(self, distances_cm: list[int], max_cm: int | None = None) -> tuple[float, ...]:
-        limit = self._max_cm if max_cm is None else max_cm
+    def _readings_m(self, distances_cm: list[int]) -> tuple[float, ...]:
+        """Centimetres (above max_distance = nothing seen) -> metres on the contract's grid."""
         d = np.asarray(distances_cm, dtype=np.float64)
-        metres = np.where((d <= limit) & (d != _UINT16_MAX), d * 0.01, np.inf)
+        metres = np.where(d <= self._max_cm, d * 0.01, np.inf)
         return tuple(float(v) for v in quantise_distances(metres, self.contract))
 
     def _sensor_frame_messages(self, frame: SensorFrame) -> list[Any]:
@@ -676,9 +683,11 @@ class MavlinkCodec:
                 continue
             size = self._frame_size(buf, pos)
             if size is None or n - pos < size:
-                break  # an incomplete frame: wait for more (stream) or report it (datagram)
+                if not final:
+                    break  # the start of a frame: wait for the rest
+                size = 0  # nothing more will come: a false start, or a frame cut short
             frame = bytes(buf[pos : pos + size])
-            if self._check_crc(frame) is not None:
+            if size == 0 or self._check_crc(frame) is not None:
                 # not a frame after all: resynchronise on the next magic byte
                 if junk_from < 0:
                     junk_from = pos
@@ -692,7 +701,7 @@ class MavlinkCodec:
         if final:
             start = junk_from if junk_from >= 0 else pos
             if start < n:
-                out.append(MalformedFrame(f"{n - start} bytes that are no complete MAVLink frame (truncated or corrupt)"))
+                out.append(MalformedFrame(f"{n - start} bytes that are no complete MAVLink frame (cut or corrupt)"))
             return n
         if junk_from >= 0:
             out.append(MalformedFrame(f"{pos - junk_from} bytes that are no valid MAVLink frame"))
@@ -833,7 +842,7 @@ class MavlinkCodec:
             return self._to_wheel_command(msg, sysid)
         if mid == dialect.MAVLINK_MSG_ID_SWARM_NEIGHBOUR_STATE:
             if msg.robot_id != sysid:
-                raise MalformedFrame(f"SWARM_NEIGHBOUR_STATE.robot_id {msg.robot_id} differs from its system id {sysid}")
+                raise MalformedFrame(f"SWARM_NEIGHBOUR_STATE.robot_id {msg.robot_id} differs from system id {sysid}")
             return NeighbourState(
                 robot_id=sysid,
                 seq=msg.seq,
@@ -857,7 +866,9 @@ class MavlinkCodec:
             if target not in (BROADCAST_ID, self.robot_id):
                 raise RejectedFrame(f"WheelCommand for robot {target}; this is robot {self.robot_id}")
             if msg.target_component not in (0, self.component_id):
-                raise RejectedFrame(f"WheelCommand for component {msg.target_component}; firmware is {self.component_id}")
+                raise RejectedFrame(
+                    f"WheelCommand for component {msg.target_component}; firmware is {self.component_id}"
+                )
         if msg.coordinate_frame not in _BODY_FRAMES:
             raise MalformedFrame(
                 f"SET_POSITION_TARGET_LOCAL_NED.coordinate_frame {msg.coordinate_frame} is no body frame "

@@ -105,7 +105,8 @@ def parse_mavlink_address(address: str) -> MavlinkAddress:
         host = host[1:-1]  # [IPv6]:port
     what = "baud rate" if kind == "serial" else "port"
     if not sep or not host or not number.isdigit():
-        raise ConfigError(f"MAVLink address {address!r} needs a {'device' if kind == 'serial' else 'host'} and a {what}; valid forms: {forms}")
+        where = "device" if kind == "serial" else "host"
+        raise ConfigError(f"MAVLink address {address!r} needs a {where} and a {what}; valid forms: {forms}")
     value = int(number)
     if kind != "serial" and not 0 <= value <= 65535:
         raise ConfigError(f"MAVLink address {address!r}: port must be 0..65535; got {value}")
@@ -140,11 +141,15 @@ class MavlinkLink(Link):
         **unknown: Any,
     ) -> None:
         if unknown:
-            raise ConfigError(f"unknown MAVLink link option(s) {', '.join(sorted(unknown))}; valid: {', '.join(_OPTIONS)}")
+            raise ConfigError(
+                f"unknown MAVLink link option(s) {', '.join(sorted(unknown))}; valid: {', '.join(_OPTIONS)}"
+            )
         super().__init__(address, accept=accept)
         self.parsed_address = parse_mavlink_address(address)
         key = load_signing_key(signing_key, signing_key_file)
-        signing = None if key is None else SigningConfig(key, link_id=signing_link_id, max_future_s=signing_max_future_s)
+        signing = None
+        if key is not None:
+            signing = SigningConfig(key, link_id=signing_link_id, max_future_s=signing_max_future_s)
         kind = self.parsed_address.kind
         self.codec = MavlinkCodec(
             role,
@@ -203,7 +208,8 @@ class MavlinkLink(Link):
                 try:
                     sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, struct.pack("4s4s", group, iface))
                 except OSError as exc:
-                    raise LinkError(f"{self.address}: cannot join multicast group {sockaddr[0]}: {exc.strerror or exc}") from None
+                    reason = exc.strerror or exc
+                    raise LinkError(f"{self.address}: cannot join multicast group {sockaddr[0]}: {reason}") from None
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)  # processes on one host hear each other
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
                 if interface:

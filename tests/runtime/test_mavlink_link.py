@@ -9,19 +9,17 @@ Signing is in test_mavlink_signing.py.
 from __future__ import annotations
 
 import errno
-import fcntl
 import math
 import os
-import pty
 import select
 import socket
 import struct
 import sys
-import termios
 import threading
-import tty
 import types
+from pathlib import Path
 from typing import Any
+from xml.etree import ElementTree
 
 import numpy as np
 import pytest
@@ -31,14 +29,13 @@ from pymavlink.dialects.v20 import common
 
 from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError, UnknownNameError
-from runtime.links import LinkClosedError, LinkError, RejectedFrame, open_link
+from runtime.links import LinkClosedError, LinkError, MalformedFrame, RejectedFrame, open_link
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_codec import (
     COMPONENT_FIRMWARE,
     COMPONENT_RUNTIME,
     WHEEL_COMMAND_TYPE_MASK,
     MavlinkCodec,
-    MalformedFrame,
     SequenceGap,
 )
 from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
@@ -127,7 +124,8 @@ def test_wheel_command_is_a_body_frd_velocity_target_with_clockwise_yaw_rate() -
 
 
 def test_heartbeat_maps_role_status_and_seq() -> None:
-    firmware = frame_of(MavlinkCodec("firmware", ROBOT).encode(Heartbeat(ROBOT, 77, Role.FIRMWARE, RobotStatus.FAULT)), "HEARTBEAT")
+    hb = Heartbeat(ROBOT, 77, Role.FIRMWARE, RobotStatus.FAULT)
+    firmware = frame_of(MavlinkCodec("firmware", ROBOT).encode(hb), "HEARTBEAT")
     assert (firmware.type, firmware.autopilot) == (common.MAV_TYPE_GROUND_ROVER, common.MAV_AUTOPILOT_GENERIC)
     assert (firmware.system_status, firmware.custom_mode) == (common.MAV_STATE_EMERGENCY, 77)
     assert firmware.get_srcSystem() == ROBOT and firmware.get_srcComponent() == COMPONENT_FIRMWARE
@@ -142,6 +140,20 @@ def test_decoded_signs_follow_the_contract_frame() -> None:
     assert got is not None and got.pose == (1.0, 2.0, 0.5)
     cmd = fw.decode(rt.encode(WheelCommand(ROBOT, 1, 0.0, -1.0, action=4)))  # rotate cw
     assert cmd is not None and cmd.angular_radps == -1.0 and cmd.action == 4
+
+
+def test_the_generated_dialect_matches_swarm_xml_and_the_installed_common_dialect() -> None:
+    """A stale swarm.py (swarm.xml edited, scripts/gen_mavlink_dialect.py not run) fails here."""
+    assert dialect.WIRE_PROTOCOL_VERSION == "2.0"
+    xml = ElementTree.parse(Path(dialect.__file__).with_name("swarm.xml"))
+    messages = xml.getroot().find("messages")
+    assert messages is not None
+    for message in messages.findall("message"):
+        generated = dialect.mavlink_map[int(message.get("id"))]
+        assert generated.msgname == message.get("name")
+        assert generated.fieldnames == [f.get("name") for f in message.findall("field")]
+    for msg_id in (0, 30, 32, 84, 132):  # the standard messages used: wire-compatible with stock tools
+        assert dialect.mavlink_map[msg_id].crc_extra == common.mavlink_map[msg_id].crc_extra
 
 
 # ---- round trips ------------------------------------------------------------------------------
@@ -167,7 +179,8 @@ def test_neighbour_states_round_trip_over_udp() -> None:
     listener = open_link("mavlink:udpin:127.0.0.1:0", robot_id=4, role="neighbour")
     talker = open_link(f"mavlink:udpout:127.0.0.1:{listener.local_address[1]}", robot_id=ROBOT, role="neighbour")
     try:
-        state = NeighbourState(ROBOT, 11, 3.2, (-0.25, 0.7071067811865476, -3.1), (INF, 0.08, 0.0123, 0.49, INF, 0.11, 0.3333, 0.05))
+        readings = (INF, 0.08, 0.0123, 0.49, INF, 0.11, 0.3333, 0.05)
+        state = NeighbourState(ROBOT, 11, 3.2, (-0.25, 0.7071067811865476, -3.1), readings)
         talker.send(state)
         got = listener.recv(2.0)
         assert got == talker.quantise(state)
@@ -279,6 +292,14 @@ def test_a_corrupted_frame_is_malformed_and_does_not_become_a_record() -> None:
     assert rt.counters.internal_errors == 0
 
 
+def test_a_false_frame_start_in_a_datagram_does_not_hide_the_frame_behind_it() -> None:
+    fw, rt = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT)
+    junk = b"\xfd\xf0\x00junk claiming 240 bytes"
+    items = rt.feed(junk + fw.encode(Heartbeat(ROBOT, 1, Role.FIRMWARE)))
+    assert len(items) == 2 and isinstance(items[0], MalformedFrame)
+    assert items[1] == Heartbeat(ROBOT, 1, Role.FIRMWARE)
+
+
 # ---- roles and destinations ----------------------------------------------------------------------
 def test_firmware_rejects_wheel_commands_for_another_robot() -> None:
     firmware = MavlinkCodec("firmware", ROBOT)
@@ -371,6 +392,8 @@ class _PtySerial:
     """The slice of pyserial's Serial the link uses, over a pseudo-terminal (pyserial is not installed)."""
 
     def __init__(self, port: str, baudrate: int, timeout: float | None = None) -> None:
+        import tty
+
         self.fd = os.open(port, os.O_RDWR | os.O_NOCTTY)
         tty.setraw(self.fd)
         self.baudrate = baudrate
@@ -378,6 +401,9 @@ class _PtySerial:
 
     @property
     def in_waiting(self) -> int:
+        import fcntl
+        import termios
+
         return struct.unpack("i", fcntl.ioctl(self.fd, termios.FIONREAD, b"\0\0\0\0"))[0]
 
     def read(self, size: int = 1) -> bytes:
@@ -392,6 +418,8 @@ class _PtySerial:
 
 
 def test_serial_links_reassemble_frames_split_across_reads_and_skip_line_noise(monkeypatch: pytest.MonkeyPatch) -> None:
+    pty = pytest.importorskip("pty", reason="needs POSIX pseudo-terminals")
+    tty = pytest.importorskip("tty")
     monkeypatch.setitem(sys.modules, "serial", types.SimpleNamespace(Serial=_PtySerial))
     master, slave = pty.openpty()
     tty.setraw(master)

@@ -178,6 +178,9 @@ ALLOWED = (SensorFrame, WheelCommand, NeighbourState, Heartbeat, MalformedFrame,
 @pytest.fixture
 def no_hang() -> Iterator[None]:
     """Fail (instead of hanging CI) if a fuzz test runs for more than a minute."""
+    if not hasattr(signal, "SIGALRM"):
+        yield
+        return
 
     def expire(signum: int, frame: object) -> None:
         raise TimeoutError("decoder fuzz test hung")
@@ -273,5 +276,6 @@ def test_well_framed_frames_with_random_payloads_only_ever_decode_into_records_o
     _check(receivers, frame)
     # a sensor frame's parts in random order with random contents: still only records or errors
     rng = random.Random(len(payload) * 1000 + msgid)
-    parts = [_frame_with_valid_crc(rng.choice(_OURS), payload, ROBOT, 1, TEST_KEY if signed else None) for _ in range(4)]
+    key = TEST_KEY if signed else None
+    parts = [_frame_with_valid_crc(rng.choice(_OURS), payload, ROBOT, 1, key) for _ in range(4)]
     _check(receivers, b"".join(parts))
