@@ -45,9 +45,19 @@ from sim_bridge.faults import FaultModel, FaultProfile, load_fault_profile
 from sim_bridge.tasks import TaskSpec, get_task
 from sim_bridge.twin import Twin, TwinConfig
 
-__all__ = ["EnvConfig", "SwarmEnv", "END_REASONS"]
+__all__ = ["EnvConfig", "SwarmEnv", "END_REASONS", "evaluation_seed"]
 
 END_REASONS = ("completed", "diverged", "collision", "step_limit")
+
+
+def evaluation_seed(run_seed: int, n_robots: int, test: int) -> int:
+    """The environment seed of evaluation test ``test`` with ``n_robots`` robots.
+
+    ``swarm-eval`` (in process) and ``swarm-sil`` (real processes) both use it, so the
+    same ``--seed`` gives the same starts; it is a stream of its own, never one a
+    training episode used.
+    """
+    return int(np.random.SeedSequence([run_seed, 0xE7A1, n_robots, test]).generate_state(1)[0])
 
 
 @dataclass(frozen=True)

@@ -85,6 +85,9 @@ class RunnerConfig:
     exploration: str = "boltzmann"  # or "epsilon_greedy"
     min_temperature: float = 0.05  # below this the Boltzmann policy is greedy
     end_on_collision: bool = True  # thesis: a collision ends a training episode
+    # the episode is "completed" when D_T falls below this (thesis: 1); 0 = never, so the
+    # swarm also learns to hold a near-perfect formation instead of the episode ending there
+    completed_total: float = 1.0
     # fault profiles drawn per episode (uniformly); ["none"] = no faults (thesis)
     fault_profiles: tuple[str, ...] = ("none",)
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from runtime.errors import ConfigError
 from runtime.files import atomic_write_text
-from sim_bridge.env import EnvConfig, SwarmEnv
+from sim_bridge.env import EnvConfig, SwarmEnv, evaluation_seed
 from sim_bridge.tasks import get_task
 
 __all__ = ["EvalConfig", "EvalRow", "TestResult", "evaluate", "paper_rows", "format_table", "QPolicy", "PAPER_RESULTS"]
@@ -98,13 +98,8 @@ def paper_rows(task: str) -> dict[int, dict[str, float]]:
     }
 
 
-def test_seed(run_seed: int, n: int, test: int) -> int:
-    """Evaluation starts: a stream of its own, never one a training episode used."""
-    return int(np.random.SeedSequence([run_seed, 0xE7A1, n, test]).generate_state(1)[0])
-
-
 def run_test(policy: QPolicy, config: EvalConfig, n: int, test: int, *, record: bool = False) -> TestResult:
-    seed = test_seed(config.seed, n, test)
+    seed = evaluation_seed(config.seed, n, test)
     env_cfg = EnvConfig(
         task=config.task,
         n_robots=n,

@@ -207,6 +207,7 @@ class Trainer:
                     max_steps=stage.steps_per_episode,
                     faults=profile,
                     end_on_collision=self.config.runner.end_on_collision,
+                    completed_total=self.config.runner.completed_total,
                 ),
                 self.contract,
             )
