@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,7 +106,12 @@ def export_onnx(model: LoadedModel, out_path: Path, *, opset: int = DEFAULT_OPSE
     out_path = check_output_path(out_path)
     wrapper = PolicyExportWrapper(model.network).eval()
     example = torch.zeros((1, *contract.window_shape), dtype=torch.float32)
-    with atomic_output(out_path) as tmp:
+    with atomic_output(out_path) as tmp, warnings.catch_warnings():
+        # The TorchScript exporter warns that it is the legacy path, that an LSTM exported with
+        # batch != 1 may not run at other sizes and that nn.LSTM's input checks trace as
+        # constants; we export at batch 1 with a dynamic axis and prove other batch sizes run
+        # (check_parity), so all of them are noise here.
+        warnings.simplefilter("ignore")
         # dynamo=False: the TorchScript exporter needs no onnxscript and keeps nn.LSTM as one op
         torch.onnx.export(
             wrapper,

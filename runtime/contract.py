@@ -48,6 +48,7 @@ padded by repeating the first block (whose previous action is "stop").
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -259,7 +260,10 @@ def build_step_features(
         previous_actions   [n]        action index taken at the previous tick
         -> features        [n, 33]    float32
 
-    A deployed robot calls this with n = 1 and one row per neighbour it has heard.
+    A deployed robot calls this with n = 1 and one row per neighbour it has heard.  For
+    n = 1 a shorter path runs (:func:`_one_robot_features`: the same operations on the same
+    values with fewer numpy calls); it returns bit-identical blocks, which
+    ``tests/runtime/test_contract_fast_path.py`` checks against the batched path.
     """
     c = contract
     own_readings = np.asarray(own_readings, dtype=np.float32)
@@ -281,9 +285,25 @@ def build_step_features(
             f"neighbour_readings must be [n, m, {c.n_sensors}] and neighbour_ages_s [n, m]; "
             f"got {nb_read.shape} and {ages.shape} for m={m}"
         )
-    if prev.shape != (n,) or not np.all((prev >= 0) & (prev < c.n_actions)):
+    if prev.shape != (n,) or not ((prev >= 0) & (prev < c.n_actions)).all():
         raise ContractError(f"previous_actions must be [n] ints in 0..{c.n_actions - 1}; got {prev!r}")
+    if n == 1:
+        return _one_robot_features(own_readings, own_pose, nb_pose, nb_read, ages, int(prev.astype(np.int64)[0]), c)
+    return _batched_features(own_readings, own_pose, nb_pose, nb_read, ages, prev, c)
 
+
+def _batched_features(
+    own_readings: np.ndarray,
+    own_pose: np.ndarray,
+    nb_pose: np.ndarray,
+    nb_read: np.ndarray,
+    ages: np.ndarray,
+    prev: np.ndarray,
+    c: Contract,
+) -> np.ndarray:
+    """The batched path of :func:`build_step_features` (inputs converted and checked there)."""
+    n = own_readings.shape[0]
+    m = nb_pose.shape[1]
     out = np.zeros((n, c.features_per_step), dtype=np.float32)
     out[:, : c.n_sensors] = own_readings
     out[np.arange(n), c.features_per_step - c.n_actions + prev.astype(np.int64)] = 1.0
@@ -317,6 +337,87 @@ def build_step_features(
         out[who, base : base + c.n_sensors] = nb_read[who, idx]
         out[who, base + c.n_sensors] = np.minimum(dist[who, idx], c.distance_scale_m) / c.distance_scale_m
         out[who, base + c.n_sensors + 1] = bearing[who, idx]
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _absent_block(contract: Contract) -> np.ndarray:
+    """A step block [1, F] with zero readings, no previous action and both neighbours absent (read-only)."""
+    out = np.zeros((1, contract.features_per_step), dtype=np.float32)
+    for j in range(contract.n_neighbours):
+        base = contract.n_sensors + j * contract.neighbour_block
+        out[0, base + contract.n_sensors] = contract.absent_neighbour_distance
+        out[0, base + contract.n_sensors + 1] = contract.absent_neighbour_bearing
+    out.setflags(write=False)
+    return out
+
+
+#: up to this many neighbour messages, the one-robot path selects in plain Python (cheaper than numpy's overhead)
+_PYTHON_SELECT_MAX = 16
+
+
+def _one_robot_features(
+    own_readings: np.ndarray,
+    own_pose: np.ndarray,
+    nb_pose: np.ndarray,
+    nb_read: np.ndarray,
+    ages: np.ndarray,
+    prev: int,
+    c: Contract,
+) -> np.ndarray:
+    """:func:`_batched_features` for one robot, with a fraction of the numpy calls.
+
+    Why it is bit-identical to the batched path on the same (converted) inputs:
+
+    * distances and bearings come from the same ufuncs (``np.hypot``, ``np.arctan2``) on the
+      same float64 values, each over a fresh contiguous array of the same length m as the
+      batched [1, m] arrays, so numpy runs the same inner loop (SIMD or not);
+    * the rest is IEEE arithmetic that is correctly rounded whether numpy or Python does it
+      (subtraction, division, the float32 casts); Python's float ``%`` is the same algorithm as
+      numpy's ``remainder`` (fmod, then the divisor's sign); comparisons are the same IEEE
+      comparisons, and ``min(d, scale)`` picks the double ``np.minimum`` picks (``d`` is
+      finite for a fresh neighbour);
+    * selection: sorting the fresh messages by (distance, message index) is exactly the
+      batched stable argsort with stale ones keyed ``inf`` (fresh distances are finite, so
+      there are no NaN keys).
+    """
+    out = _absent_block(c).copy()
+    out[0, : c.n_sensors] = own_readings[0]
+    out[0, c.features_per_step - c.n_actions + prev] = 1.0
+    m = nb_pose.shape[1]
+    if m == 0:
+        return out
+    x, y, yaw = own_pose[0]
+    dx = nb_pose[0, :, 0] - x
+    dy = nb_pose[0, :, 1] - y
+    dist = np.hypot(dx, dy)
+    if m <= _PYTHON_SELECT_MAX:
+        limit = c.max_message_age_s
+        isfinite = math.isfinite
+        dists = dist.tolist()
+        fresh = [
+            (d, i)
+            for i, (a, d) in enumerate(zip(ages[0].tolist(), dists))
+            if isfinite(a) and a >= 0.0 and a <= limit and isfinite(d)
+        ]
+        chosen = [i for _, i in sorted(fresh)[: c.n_neighbours]]
+    else:
+        a = ages[0]
+        with np.errstate(invalid="ignore"):
+            mask = np.isfinite(a) & (a >= 0.0) & (a <= c.max_message_age_s) & np.isfinite(dist)
+        order = np.argsort(np.where(mask, dist, np.inf), kind="stable")[: c.n_neighbours].tolist()
+        chosen = [i for i in order if mask[i]]
+        dists = dist.tolist()
+    if not chosen:
+        return out
+    angles = np.arctan2(dy, dx).tolist()
+    two_pi = 2.0 * math.pi
+    scale = c.distance_scale_m
+    for j, idx in enumerate(chosen):
+        base = c.n_sensors + j * c.neighbour_block
+        out[0, base : base + c.n_sensors] = nb_read[0, idx]
+        out[0, base + c.n_sensors] = min(dists[idx], scale) / scale
+        out[0, base + c.n_sensors + 1] = ((angles[idx] - yaw + math.pi) % two_pi - math.pi) / math.pi
     return out
 
 

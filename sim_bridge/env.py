@@ -43,9 +43,9 @@ from runtime.contract import (
 from runtime.errors import ConfigError
 from sim_bridge.faults import FaultModel, FaultProfile, load_fault_profile
 from sim_bridge.tasks import TaskSpec, get_task
-from sim_bridge.twin import Twin, TwinConfig
+from sim_bridge.twin import StepResult, Twin, TwinConfig
 
-__all__ = ["EnvConfig", "SwarmEnv", "END_REASONS", "evaluation_seed"]
+__all__ = ["EnvConfig", "SwarmEnv", "TickSensing", "END_REASONS", "evaluation_seed"]
 
 END_REASONS = ("completed", "diverged", "collision", "step_limit")
 
@@ -58,6 +58,30 @@ def evaluation_seed(run_seed: int, n_robots: int, test: int) -> int:
     training episode used.
     """
     return int(np.random.SeedSequence([run_seed, 0xE7A1, n_robots, test]).generate_state(1)[0])
+
+
+@dataclass(frozen=True, eq=False)
+class TickSensing:
+    """What the world gave the robots at one tick: the inputs of every robot's observation.
+
+    The software-in-the-loop bridge sends exactly these over the links, so a deployed
+    runtime sees what the in-process observation was built from (one world code path).
+    Arrays are read-only.
+
+    - ``distances_m`` [n, n_sensors]: each firmware's readings (sensor faults applied, on
+      the contract's 1 cm grid, ``inf`` = nothing in range);
+    - ``poses`` [n, 3]: x_m, y_m, yaw_rad of every robot;
+    - ``alive`` [n]: False for a robot the fault model has failed (it sends and hears nothing);
+    - ``delivered``, ``latency_ticks`` [receiver, sender]: the fault model's radio verdict for
+      the broadcasts of this tick (a message older than the episode is already dropped).
+    """
+
+    tick: int
+    distances_m: np.ndarray
+    poses: np.ndarray
+    alive: np.ndarray
+    delivered: np.ndarray
+    latency_ticks: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -110,6 +134,7 @@ class SwarmEnv:
         self._tick = 0
         self._prev_actions = np.zeros(n, dtype=np.int64)
         self._discrepancy = np.zeros(n)
+        self._sensing: TickSensing | None = None
         self._needs_reset = True
         self._ended = False
 
@@ -164,6 +189,51 @@ class SwarmEnv:
         acts = np.where(alive, acts, Action.STOP).astype(np.int64)
         prev_positions = self.twin.positions
         result = self.twin.step_actions(acts, frozen=~alive)
+        return self._after_motion(prev_positions, result, acts, acts != Action.STOP)
+
+    def step_velocities(
+        self, v_mps: np.ndarray, w_radps: np.ndarray, actions: np.ndarray | None = None
+    ) -> tuple[np.ndarray, bool, bool, dict]:
+        """:meth:`step` with body velocities [n] (m/s, rad/s ccw) instead of action indices.
+
+        For the software-in-the-loop bridge, whose robots send wheel commands.  ``actions``
+        [n] are the action indices that produced the commands (-1: not a policy action,
+        e.g. a failsafe stop or a robot that did not answer); they only feed this
+        environment's own "previous action" feature (-1 counts as stop).  Everything else
+        (failed robots frozen, collisions, discrepancy, end of episode, the next
+        observation) is :meth:`step`'s code path.  A command equal to a row of the
+        contract's action table moves a robot exactly as that action does in :meth:`step`.
+        """
+        if self._needs_reset:
+            raise ConfigError("call reset() before step_velocities()")
+        if self._ended:
+            raise ConfigError("the episode has ended (terminated or truncated); call reset()")
+        n = self.n_robots
+        v = np.asarray(v_mps, dtype=np.float64)
+        w = np.asarray(w_radps, dtype=np.float64)
+        if v.shape != (n,) or w.shape != (n,):
+            raise ConfigError(f"v_mps and w_radps must have shape ({n},); got {v.shape} and {w.shape}")
+        if not (np.all(np.isfinite(v)) and np.all(np.isfinite(w))):
+            raise ConfigError("v_mps and w_radps must be finite (0 for a robot that holds still)")
+        if actions is None:
+            acts = np.full(n, -1, dtype=np.int64)
+        else:
+            acts = np.asarray(actions)
+            if acts.shape != (n,) or not np.issubdtype(acts.dtype, np.integer):
+                raise ConfigError(f"actions must be an int array of shape ({n},); got {acts.dtype} {acts.shape}")
+            if np.any((acts < -1) | (acts >= self.contract.n_actions)):
+                raise ConfigError(f"actions must be -1 or in 0..{self.contract.n_actions - 1}; got {acts.tolist()}")
+        alive = self.faults.robot_alive(self._tick)
+        prev_actions = np.where(alive & (acts >= 0), acts, Action.STOP).astype(np.int64)
+        moved = alive & ((v != 0.0) | (w != 0.0))
+        prev_positions = self.twin.positions
+        result = self.twin.step_velocities(np.where(alive, v, 0.0), np.where(alive, w, 0.0), frozen=~alive)
+        return self._after_motion(prev_positions, result, prev_actions, moved)
+
+    def _after_motion(
+        self, prev_positions: np.ndarray, result: StepResult, acts: np.ndarray, moved: np.ndarray
+    ) -> tuple[np.ndarray, bool, bool, dict]:
+        n = self.n_robots
         # a robot hit while standing still has collided too (it gets U_C like the mover)
         collided = result.collided.copy()
         for i, j in result.contacts:
@@ -192,7 +262,7 @@ class SwarmEnv:
         info = self._info(
             discrepancy_prev=discrepancy_prev,
             only_moved=only_moved,
-            moved=acts != Action.STOP,
+            moved=moved,
             collided=collided,
             end_reason=end_reason,
         )
@@ -207,6 +277,16 @@ class SwarmEnv:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    @property
+    def sensing(self) -> TickSensing:
+        """The inputs of the current observation (the tick of the last reset/step).
+
+        Reading it draws nothing: it is what :meth:`reset`/:meth:`step` already sampled.
+        """
+        if self._sensing is None:
+            raise ConfigError("call reset() before reading sensing")
+        return self._sensing
+
     # ---- internals -------------------------------------------------------------------------
     def sensor_distances(self) -> np.ndarray:
         """What each robot's firmware reports this tick: faulted distances on the contract grid."""
@@ -217,7 +297,8 @@ class SwarmEnv:
     def _observe(self) -> np.ndarray:
         n = self.n_robots
         poses = self.twin.poses
-        readings = readings_from_distances(self.sensor_distances(), self.contract)
+        distances = self.sensor_distances()
+        readings = readings_from_distances(distances, self.contract)
         slot = self._tick % self._sent_pose.shape[0]
         self._sent_pose[slot] = poses
         self._sent_readings[slot] = readings
@@ -229,6 +310,13 @@ class SwarmEnv:
         nb_pose = self._sent_pose[src_slot, senders]  # [n, n, 3]
         nb_readings = self._sent_readings[src_slot, senders]  # [n, n, 8]
         ages = np.where(delivered, latency * self.contract.tau_s, np.nan)
+        sensing = TickSensing(
+            self._tick, np.asarray(distances, dtype=np.float64).copy(), poses.copy(),
+            self.faults.robot_alive(self._tick), delivered.copy(), latency.copy(),
+        )
+        for array in (sensing.distances_m, sensing.poses, sensing.alive, sensing.delivered, sensing.latency_ticks):
+            array.setflags(write=False)
+        self._sensing = sensing
         step = build_step_features(readings, poses, nb_pose, nb_readings, ages, self._prev_actions, self.contract)
         return self._window.push(step)
 

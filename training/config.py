@@ -44,8 +44,13 @@ class StageConfig:
     steps_per_episode: int
     initial_temperature: float
     learning_rate: float
+    # random-start scale for this stage (max pairwise distance <= factor * d_r * n);
+    # None = the task's own (thesis: 3).  A curriculum may start denser and widen it.
+    start_spread_factor: float | None = None
 
     def __post_init__(self) -> None:
+        if self.start_spread_factor is not None and not self.start_spread_factor > 0.0:
+            raise ConfigError(f"stage start_spread_factor must be > 0 or absent; got {self.start_spread_factor}")
         for name in ("robots", "episodes", "steps_per_episode"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -171,7 +176,11 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
 
     def plain(value: Any) -> Any:
         if dataclasses.is_dataclass(value):
-            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+            return {
+                f.name: plain(getattr(value, f.name))
+                for f in dataclasses.fields(value)
+                if getattr(value, f.name) is not None  # TOML has no null: absent = default
+            }
         if isinstance(value, (list, tuple)):
             return [plain(v) for v in value]
         return value

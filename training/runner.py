@@ -58,6 +58,7 @@ from runtime.files import atomic_output, atomic_write_text
 from sim_bridge.env import EnvConfig, SwarmEnv
 from sim_bridge.rewards import RewardConfig, thesis_reward
 from sim_bridge.tasks import get_task
+from sim_bridge.twin import TwinConfig
 from training.algorithm import DoubleDQN
 from training.config import TrainConfig, config_from_mapping, config_to_dict
 from training.exploration import boltzmann_action, epsilon_greedy_action, linear_temperature
@@ -198,8 +199,11 @@ class Trainer:
 
     def _env(self, stage_idx: int, profile: str) -> SwarmEnv:
         stage = self.config.stages[stage_idx]
-        key = (stage.robots, stage.steps_per_episode, profile)
+        key = (stage.robots, stage.steps_per_episode, profile, stage.start_spread_factor)
         if key not in self._envs:
+            twin = None
+            if stage.start_spread_factor is not None:
+                twin = TwinConfig(n_robots=stage.robots, start_spread_factor=stage.start_spread_factor)
             self._envs[key] = SwarmEnv(
                 EnvConfig(
                     task=self.config.task,
@@ -208,6 +212,7 @@ class Trainer:
                     faults=profile,
                     end_on_collision=self.config.runner.end_on_collision,
                     completed_total=self.config.runner.completed_total,
+                    twin=twin,
                 ),
                 self.contract,
             )

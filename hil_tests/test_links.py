@@ -1,0 +1,92 @@
+"""The runtime against a robot's firmware link: on the twin (a real-time bridge process) or,
+with ``--firmware-link``, on a real robot.  Only what the robot itself reports is used."""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hil_tests.conftest import firmware, read_jsonl
+from runtime.contract import CONTRACT_V1
+from runtime.links import open_link
+from runtime.messages import Heartbeat, RobotStatus, Role, SensorFrame
+
+pytestmark = pytest.mark.slow
+
+TAU = CONTRACT_V1.tau_s
+
+
+def _runtime_argv(robot_id: int, address: str, model: Path, log: Path, key: Path | None, *extra: str) -> list[str]:
+    argv = [sys.executable, "-m", "runtime.cli", "--robot-id", str(robot_id), "--model", str(model),
+            "--firmware-link", address, "--log", str(log), "-q", *extra]
+    if key is not None:
+        argv += ["--signing-key", str(key)]
+    return argv
+
+
+def _wait_for(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def test_the_runtime_answers_every_sensor_frame_with_a_wheel_command(rig, processes, used, tmp_path, varied_model):
+    with firmware(rig, processes, used, tmp_path) as fw:
+        robot = fw.robot_ids[0]
+        log = tmp_path / "robot.jsonl"
+        proc = processes.start(_runtime_argv(robot, fw.addresses[robot], varied_model, log, fw.signing_key_file,
+                                             "--max-ticks", "15"), "runtime")
+        assert proc.wait(60) == 0, processes.output("runtime")
+    ticks = [line for line in read_jsonl(log) if line.get("event") == "tick"]
+    assert len(ticks) == 15
+    seqs = [t["frame_seq"] for t in ticks]
+    assert seqs == sorted(set(seqs)), "one command per frame, in order"
+    assert all(0 <= t["action"] < CONTRACT_V1.n_actions for t in ticks)
+    assert all(t["frame_status"] == "OK" for t in ticks)
+    assert read_jsonl(log)[-1]["event"] == "exit"
+    if not rig.hardware:
+        assert fw.summary()["robots"][robot - 1]["commands"] >= 15
+
+
+def _observe(address: str, robot_id: int, key: Path | None, seconds: float) -> list[SensorFrame]:
+    """Take the runtime's seat on the link and record the robot's SensorFrames."""
+    options = {"robot_id": robot_id, "role": "runtime"}
+    if key is not None:
+        options["signing_key_file"] = key
+    frames: list[SensorFrame] = []
+    with open_link(address, **options) as link:
+        end = time.monotonic() + seconds
+        next_hello = 0.0
+        while time.monotonic() < end:
+            if time.monotonic() >= next_hello:  # a udpin firmware replies to whoever spoke last
+                link.send(Heartbeat(robot_id=robot_id, seq=0, role=Role.RUNTIME))
+                next_hello = time.monotonic() + 0.5
+            record = link.recv(0.05)
+            if isinstance(record, SensorFrame):
+                frames.append(record)
+    return frames
+
+
+def test_the_firmware_stops_the_wheels_within_half_a_second_of_a_killed_runtime(rig, processes, used, tmp_path,
+                                                                                 forward_model):
+    with firmware(rig, processes, used, tmp_path) as fw:
+        robot = fw.robot_ids[0]
+        log = tmp_path / "robot.jsonl"
+        proc = processes.start(_runtime_argv(robot, fw.addresses[robot], forward_model, log, fw.signing_key_file),
+                               "runtime")
+        _wait_for(lambda: sum(line.get("event") == "tick" for line in read_jsonl(log)) >= 5, 60, "5 policy steps")
+        processes.stop(proc, signal.SIGKILL)  # no goodbye: the runtime cannot send its stop
+        frames = _observe(fw.addresses[robot], robot, fw.signing_key_file, 2.0)
+    last = [line for line in read_jsonl(log) if line.get("event") == "tick"][-1]
+    assert last["action"] == 1, "the robot was driving"
+    # the last command left right after frame `last`; by the firmware's clock the wheels must be
+    # still 0.5 s later (plus one frame period, the granularity at which frames report it)
+    after = [f for f in frames if f.time_s > last["frame_time_s"] + 0.5 + TAU + 1e-6]
+    assert len(after) >= 3, f"too few frames observed after the watchdog: {len(frames)} in all"
+    assert all(f.status is RobotStatus.STOPPED_BY_TIMEOUT for f in after)
+    assert len({f.pose for f in after}) == 1, "the robot did not move after its watchdog fired"

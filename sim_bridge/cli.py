@@ -1,0 +1,273 @@
+"""``swarm-sim`` (the bridge alone) and ``swarm-sil`` (the bridge plus one runtime process per robot).
+
+Bad input (an unknown task, a robot count the task cannot use, a link the machine lacks,
+a port in use, a model built for another contract, ...) is one line on stderr and exit
+code 2, before any process starts or any port stays bound.  A run that fails after it
+started (a crashed process, the wall-clock limit) exits 1; Ctrl-C / SIGTERM stop every
+process and exit 130 / 143.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+from runtime.errors import ConfigError, SwarmError
+
+__all__ = ["sim_main", "sil_main"]
+
+log = logging.getLogger("sim_bridge.cli")
+
+_SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, not usage + message
+        raise _UsageError(message)
+
+
+def _robot_at_tick(text: str) -> tuple[int, int]:
+    robot, sep, tick = text.partition("@")
+    if not sep or not robot.strip().isdigit() or not tick.strip().isdigit():
+        raise argparse.ArgumentTypeError(f"expected ROBOT@TICK (e.g. 3@20), got {text!r}")
+    return int(robot), int(tick)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, help="dispersion, square_lattice, aggregation or chain")
+    p.add_argument("--robots", type=int, required=True, metavar="N", help="swarm size")
+    p.add_argument("--link", default="mavlink", metavar="LINK",
+                   help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
+                        "template with {id}, e.g. can:socketcan:vcan{id}")
+    p.add_argument("--port-base", type=int, default=None, metavar="P",
+                   help="robot k's firmware link uses port P + k (default: mavlink 14600, can 43200)")
+    p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
+    p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
+    p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
+    p.add_argument("--no-settle-stop", action="store_true",
+                   help="run all K steps instead of ending when the swarm settles (the evaluation rule)")
+    p.add_argument("--cut-link", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
+                   help="fault injection: the robot's firmware link carries nothing from that tick on")
+    p.add_argument("--answer-timeout-s", type=float, default=2.0, metavar="S",
+                   help="lockstep: wait this long for each robot's answers before it holds still (default 2)")
+    p.add_argument("--join-timeout-s", type=float, default=None, metavar="S",
+                   help="wait this long before tick 0 for every robot to be heard (swarm-sim 60, swarm-sil 120)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+
+
+def _logging(verbose: bool, quiet: bool = False) -> None:
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+
+
+def _fail(prog: str, message: str, code: int = 2) -> int:
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return code
+
+
+# ---- swarm-sim ---------------------------------------------------------------------------------
+def _sim_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="swarm-sim",
+        description="Run the twin and the firmware side of every robot's link (the SIL bridge); "
+                    "start one swarm-runtime per robot against it (or use swarm-sil, which does both).",
+    )
+    _common(p)
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true", help="step when every robot has answered (deterministic)")
+    mode.add_argument("--realtime", action="store_true", help="step every tau of wall time (default)")
+    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="MAVLink 2 signing key: refuse unsigned or forged frames")
+    p.add_argument("--json", type=Path, default=Path("swarm-sim-summary.json"), metavar="FILE",
+                   help="JSON summary (default swarm-sim-summary.json)")
+    p.add_argument("--tick-log", type=Path, metavar="FILE", help="JSON lines: ready, one per tick, end (for supervisors)")
+    p.add_argument("--no-relay", action="store_true",
+                   help="the runtimes have a neighbour link of their own: relay nothing (real time only)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no line per tick")
+    return p
+
+
+def sim_main(argv: list[str] | None = None) -> int:
+    prog = "swarm-sim"
+    try:
+        args = _sim_parser().parse_args(argv)
+    except _UsageError as exc:
+        return _fail(prog, str(exc))
+    _logging(args.verbose, args.quiet)
+    from runtime.files import check_output_path
+    from runtime.links.mavlink_codec import load_signing_key
+    from sim_bridge.bridge import Bridge, BridgeConfig, TickReport, write_summary
+
+    tick_file = None
+    try:
+        check_output_path(args.json)
+        key = load_signing_key(None, args.signing_key_file) if args.signing_key_file is not None else None
+        config = BridgeConfig(
+            task=args.task, n_robots=args.robots, link=args.link, port_base=args.port_base,
+            lockstep=args.lockstep, faults=args.faults, seed=args.seed, max_steps=args.steps,
+            stop_when_settled=not args.no_settle_stop, answer_timeout_s=args.answer_timeout_s,
+            join_timeout_s=60.0 if args.join_timeout_s is None else args.join_timeout_s,
+            signing_key=key, cut_links=tuple(args.cut_link), relay=not args.no_relay,
+        )
+        if args.tick_log is not None:
+            try:
+                tick_file = open(check_output_path(args.tick_log), "w", buffering=1, encoding="utf-8")
+            except OSError as exc:
+                raise ConfigError(f"cannot write --tick-log {args.tick_log}: {exc.strerror or exc}") from None
+        bridge = Bridge(config).open()
+    except SwarmError as exc:
+        if tick_file is not None:
+            tick_file.close()
+        return _fail(prog, str(exc))
+
+    def emit(entry: dict[str, Any]) -> None:
+        if tick_file is not None:
+            tick_file.write(json.dumps(entry, separators=(",", ":")) + "\n")
+
+    def on_tick(r: TickReport) -> None:
+        emit({"event": "tick", **r.__dict__})
+        if not args.quiet:
+            print(f"tick {r.tick:5d}  D_T {r.dt_total:10.3f}  D_T/n {r.dt_per_robot:8.3f}  "
+                  f"answered {r.answered}/{r.live}  collisions {r.collisions}", flush=True)
+
+    stopped_by: list[int] = []
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stopped_by.append(signum)
+        bridge.stop()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_EXIT}
+    try:
+        emit({"event": "ready", "link": config.plan.describe(), "ports": config.plan.ports(config.n_robots)})
+        if not args.quiet:
+            print(f"swarm-sim: {config.task}, {config.n_robots} robots, {config.plan.describe()}, "
+                  f"{'lockstep' if config.lockstep else 'real time'}, faults {bridge._profile.name}; waiting for robots",
+                  flush=True)
+        summary = bridge.run(on_tick)
+        write_summary(args.json, summary)
+        emit({"event": "end", "end_reason": summary["end_reason"], "steps": summary["steps"]})
+        print(
+            f"swarm-sim: {summary['end_reason']} after {summary['steps']} ticks; D_T/n "
+            f"{summary['initial_dt_per_robot']:.3f} -> {summary['final_dt_per_robot']:.3f}, "
+            f"collisions {summary['collisions']}, {summary['ticks_per_s']:.1f} ticks/s; summary {args.json}",
+            flush=True,
+        )
+    except SwarmError as exc:
+        return _fail(prog, str(exc), 1)
+    finally:
+        bridge.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if tick_file is not None:
+            tick_file.close()
+    return _SIGNAL_EXIT[stopped_by[0]] if stopped_by else 0
+
+
+# ---- swarm-sil ---------------------------------------------------------------------------------
+def _sil_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="swarm-sil",
+        description="Software in the loop: the bridge and one swarm-runtime process per robot on this "
+                    "machine, real sockets; prints the episode's figures and writes the trajectory figure.",
+    )
+    p.add_argument("--task", default="dispersion", help="dispersion (default), square_lattice, aggregation or chain")
+    p.add_argument("--robots", type=int, default=7, metavar="N", help="swarm size (default 7)")
+    p.add_argument("--link", default="mavlink", metavar="LINK",
+                   help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
+                        "template with {id}, e.g. can:socketcan:vcan{id}")
+    p.add_argument("--port-base", type=int, default=None, metavar="P",
+                   help="robot k's firmware link uses port P + k (default: mavlink 14600, can 43200)")
+    p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
+    p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
+    p.add_argument("--model", type=Path, default=None, metavar="FILE.onnx", help="ONNX policy (default: the shipped one for --task)")
+    p.add_argument("--lockstep", action="store_true", help="deterministic: the twin steps when every robot answered "
+                                                          "(default: real time, tau = 0.2 s)")
+    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="MAVLink 2 signing key for every link")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the report (per tick trajectory included) as JSON")
+    p.add_argument("--figure", type=Path, metavar="FILE.png", help="write the top-view trajectory figure")
+    p.add_argument("--no-settle-stop", action="store_true", help="run all K steps instead of ending when settled")
+    p.add_argument("--kill", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
+                   help="fault injection: SIGKILL the robot's runtime at that tick")
+    p.add_argument("--restart", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
+                   help="fault injection: start the robot's runtime again at that tick")
+    p.add_argument("--cut-link", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
+                   help="fault injection: cut the robot's firmware link at that tick")
+    p.add_argument("--neighbour-link", metavar="ADDR", default=None,
+                   help="runtimes broadcast neighbour states on this shared link (e.g. mavlink:mcast:239.0.0.1:14550) "
+                        "instead of through the bridge's radio; real time, no message faults")
+    p.add_argument("--timeout-s", type=float, default=None, metavar="S", help="wall-clock limit of the whole run")
+    p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep every process's logs in DIR")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def sil_main(argv: list[str] | None = None) -> int:
+    prog = "swarm-sil"
+    try:
+        args = _sil_parser().parse_args(argv)
+    except _UsageError as exc:
+        return _fail(prog, str(exc))
+    _logging(args.verbose, quiet=not args.verbose)
+    from sim_bridge.sil import SilConfig, SilError, SilRun, format_report, run_sil
+
+    try:
+        config = SilConfig(
+            task=args.task, n_robots=args.robots, link=args.link, faults=args.faults, steps=args.steps,
+            seed=args.seed, lockstep=args.lockstep, model=args.model, port_base=args.port_base,
+            signing_key_file=args.signing_key_file, kill=tuple(args.kill), restart=tuple(args.restart),
+            cut_links=tuple(args.cut_link), stop_when_settled=not args.no_settle_stop, timeout_s=args.timeout_s,
+            work_dir=args.logs, keep_logs=args.logs is not None, neighbour_link=args.neighbour_link,
+        )
+    except SwarmError as exc:
+        return _fail(prog, str(exc))
+
+    stopped_by: list[int] = []
+    runs: list[SilRun] = []
+
+    def hook(run: SilRun) -> None:
+        runs.append(run)
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stopped_by.append(signum)
+        if not runs:
+            raise KeyboardInterrupt  # nothing started yet
+        runs[0].interrupt()  # the run stops its processes, then raises KeyboardInterrupt
+
+    def on_tick(line: dict[str, Any]) -> None:
+        if args.verbose:
+            print(f"tick {line['tick']:5d}  D_T/n {line['dt_per_robot']:8.3f}  answered {line['answered']}/{line['live']}",
+                  flush=True)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_EXIT}
+    try:
+        report = run_sil(config, json_path=args.json, figure_path=args.figure, on_tick=on_tick, run_hook=hook)
+    except KeyboardInterrupt:
+        signum = stopped_by[0] if stopped_by else signal.SIGINT
+        print(f"{prog}: interrupted; every process was stopped", file=sys.stderr)
+        return _SIGNAL_EXIT.get(signum, 130)
+    except SilError as exc:
+        return _fail(prog, str(exc), 1)
+    except SwarmError as exc:
+        return _fail(prog, str(exc))
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(format_report(report), flush=True)
+    if args.json is not None:
+        print(f"  report: {args.json}")
+    if report.crashed:
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # ``python -m sim_bridge.cli`` is swarm-sim (what swarm-sil starts)
+    raise SystemExit(sim_main())

@@ -1,0 +1,610 @@
+"""The per-robot control loop: contract windows, lockstep handshake, failsafes, signing, logs.
+
+Unit tests step :class:`runtime.loop.RobotRuntime` by hand (in-memory link, hand-moved
+clock); the others run it in a thread against real links (MAVLink over UDP, virtual CAN)
+with a scripted fake bridge on the other end.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import json
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from runtime.contract import CONTRACT_V1, Action, ObservationWindow, build_step_features, readings_from_distances
+from runtime.errors import ConfigError
+from runtime.links import Link, open_link
+from runtime.loop import RobotRuntime, RuntimeConfig
+from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
+from tests.runtime.conftest import FakeClock, MemoryLink
+
+ROBOT = 3
+TAU = CONTRACT_V1.tau_s
+KEY = hashlib.sha256(b"swarm-deploy runtime-loop test key").digest()
+WRONG_KEY = hashlib.sha256(b"an attacker's key").digest()
+
+
+# ---- helpers ---------------------------------------------------------------------------------
+def grid(values: np.ndarray) -> tuple[float, ...]:
+    """Distances on the contract's 1 cm grid (what every link carries exactly)."""
+    return tuple(float(v) for v in np.round(np.asarray(values) / 0.01) * 0.01)
+
+
+def f32(values) -> tuple[float, ...]:
+    return tuple(float(np.float32(v)) for v in values)
+
+
+def frame(seq: int, rng: np.random.Generator, pose=None, robot: int = ROBOT, time_s: float | None = None) -> SensorFrame:
+    readings = grid(rng.uniform(0.0, 0.45, 8))
+    readings = tuple(np.inf if k % 3 == 0 else r for k, r in enumerate(readings))  # some see nothing
+    if pose is None:
+        pose = f32((rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-3.0, 3.0)))
+    return SensorFrame(robot, seq, round(seq * TAU, 3) if time_s is None else time_s, readings, pose)
+
+
+def state_near(robot: int, seq: int, time_s: float, around: SensorFrame, rng: np.random.Generator) -> NeighbourState:
+    x, y, _ = around.pose
+    pose = f32((x + rng.uniform(-0.4, 0.4), y + rng.uniform(-0.4, 0.4), rng.uniform(-3.0, 3.0)))
+    return NeighbourState(robot, seq, time_s, pose, grid(rng.uniform(0.0, 0.45, 8)))
+
+
+@dataclass
+class Expected:
+    """The contract's own computation of what the runtime must do, tick by tick."""
+
+    policy: object
+    window: ObservationWindow = field(default_factory=lambda: ObservationWindow(1))
+    previous: int = Action.STOP
+
+    def step(self, fr: SensorFrame, states: list[NeighbourState], ages_s: list[float]) -> tuple[int, np.ndarray]:
+        order = np.argsort([s.robot_id for s in states], kind="stable")
+        states = [states[i] for i in order]
+        ages = np.asarray(ages_s, dtype=np.float64)[order] if states else np.zeros(0)
+        m = len(states)
+        step = build_step_features(
+            readings_from_distances(np.asarray(fr.readings_m)[None]),
+            np.asarray(fr.pose)[None],
+            np.array([s.pose for s in states], dtype=np.float64).reshape(1, m, 3),
+            readings_from_distances(np.array([s.readings_m for s in states], dtype=np.float64).reshape(1, m, 8)),
+            ages.reshape(1, m),
+            np.array([self.previous]),
+        )
+        window = self.window.push(step)
+        action = self.policy.act(window[0])
+        self.previous = action
+        return action, window[0]
+
+    def without_neighbours(self, fr: SensorFrame) -> int:
+        """The action the policy would take if the neighbour blocks were ignored (for sensitivity checks)."""
+        return Expected(self.policy, copy.deepcopy(self.window), self.previous).step(fr, [], [])[0]
+
+
+def make_runtime(policy, clock=None, lockstep=False, **config) -> tuple[RobotRuntime, MemoryLink, io.StringIO]:
+    link = MemoryLink()
+    log = io.StringIO()
+    rt = RobotRuntime(RuntimeConfig(ROBOT, lockstep=lockstep, **config), policy, link, tick_log=log, clock=clock or FakeClock())
+    return rt, link, log
+
+
+def commands(link: MemoryLink) -> list[WheelCommand]:
+    return [r for r in link.sent if isinstance(r, WheelCommand)]
+
+
+def log_lines(log: io.StringIO) -> list[dict]:
+    return [json.loads(line) for line in log.getvalue().splitlines()]
+
+
+# ---- configuration ---------------------------------------------------------------------------
+@pytest.mark.parametrize("robot_id", [0, 251, -1, True])
+def test_config_refuses_robot_id_outside_1_to_250(robot_id):
+    with pytest.raises(ConfigError, match="1..250"):
+        RuntimeConfig(robot_id)
+
+
+def test_config_failsafe_is_two_tau_of_the_contract():
+    assert RuntimeConfig(1).failsafe_after_s == pytest.approx(2 * CONTRACT_V1.tau_s)
+
+
+# ---- real-time loop, stepped by hand ---------------------------------------------------------
+def until_command(rt: RobotRuntime, link: MemoryLink, clock: FakeClock, limit_s: float = 1.0) -> list:
+    """Move the clock from deadline to deadline until the runtime sends a WheelCommand; what it sent."""
+    start, end = len(link.sent), clock() + limit_s
+    for _ in range(1000):
+        if any(isinstance(r, WheelCommand) for r in link.sent[start:]):
+            break
+        assert clock() < end, "no WheelCommand"
+        clock.now_s = max(clock(), rt.next_deadline_s())
+        rt.poll(clock())
+    return link.sent[start:]
+
+
+def test_realtime_tick_sends_state_and_the_policy_action_on_the_contract_window(onnx_policy):
+    clock = FakeClock()
+    rt, link, log = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(1)
+    expected = Expected(onnx_policy)
+    sensitive = 0
+    for t in range(10, 16):
+        fr = frame(t, rng)
+        rx = clock()
+        rt.handle(fr, rx)
+        nb = [state_near(5, t, fr.time_s, fr, rng), state_near(2, t - 1, fr.time_s - TAU, fr, rng)]
+        for s in nb:
+            rt.handle(s, clock())
+        out = until_command(rt, link, clock)
+        assert [r for r in out if isinstance(r, NeighbourState)] == [NeighbourState(ROBOT, t, fr.time_s, fr.pose, fr.readings_m)]
+        (cmd,) = [r for r in out if isinstance(r, WheelCommand)]
+        my_clock = fr.time_s + (clock() - rx)  # the frame's time plus the time since it arrived
+        probe = expected.without_neighbours(fr)
+        action, _ = expected.step(fr, nb, [my_clock - s.time_s for s in nb])
+        sensitive += action != probe
+        assert cmd == WheelCommand(ROBOT, t, *CONTRACT_V1.action_table[action], action)
+        assert rt.previous_action == action
+        np.testing.assert_array_equal(rt.window, expected.window.window[0])
+        clock.advance(TAU - 0.25 * TAU - 0.01)  # the next frame arrives just before its tick
+    assert sensitive, "the fixture policy never depended on the neighbour blocks: the test could not fail"
+
+
+def test_realtime_neighbour_age_is_my_clock_since_the_frame_minus_its_time(onnx_policy):
+    clock = FakeClock(50.0)
+    rt, link, log = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(2)
+    fr = frame(10, rng)  # time_s = 2.0
+    rt.handle(fr, clock())
+    clock.advance(0.03)
+    rt.handle(state_near(4, 10, fr.time_s + 0.02, fr, rng), clock())  # stamped after my frame: its clock ran on
+    rt.handle(state_near(6, 7, fr.time_s - 3 * TAU - 0.1, fr, rng), clock())  # old
+    until_command(rt, link, clock)
+    (tick,) = [e for e in log_lines(log) if e["event"] == "tick"]
+    ages = {n["id"]: n for n in tick["neighbours"]}
+    waited = 0.25 * TAU
+    assert ages[4]["age_s"] == pytest.approx(waited - 0.02, abs=1e-9) and ages[4]["fresh"]
+    assert ages[6]["age_s"] == pytest.approx(waited + 3 * TAU + 0.1, abs=1e-9) and not ages[6]["fresh"]
+    assert tick["neighbours_used"] == [4]
+
+
+def test_tick_without_a_new_frame_repeats_the_last_command(onnx_policy):
+    clock = FakeClock()
+    rt, link, log = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(3)
+    rt.handle(frame(0, rng), clock())
+    until_command(rt, link, clock)
+    first = commands(link)[-1]
+    clock.advance(TAU)  # next tick, no new frame, not yet 2 tau of silence
+    rt.poll(clock())
+    assert commands(link)[-1] == first and rt.stats.holds == 1 and rt.stats.ticks == 1
+    assert [e["event"] for e in log_lines(log)][-1] == "hold"
+
+
+def test_failsafe_stops_after_two_tau_of_silence_every_tau_then_resumes_with_a_fresh_window(onnx_policy):
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(4)
+    for t in range(3):
+        last_rx = clock()
+        rt.handle(frame(t, rng), last_rx)
+        until_command(rt, link, clock)
+        clock.advance(TAU - 0.25 * TAU - 0.01)
+    stop_times = []
+    for _ in range(1000):
+        if clock() >= last_rx + 2.0:
+            break
+        clock.now_s = rt.next_deadline_s()
+        before = len(link.sent)
+        rt.poll(clock())
+        stop_times += [clock() for r in link.sent[before:] if isinstance(r, WheelCommand) and r.action == -1]
+    assert rt.in_failsafe
+    assert stop_times[0] == pytest.approx(last_rx + 2 * TAU)
+    np.testing.assert_allclose(np.diff(stop_times), TAU)
+    assert all(c.is_stop and c.seq == 2 for c in commands(link)[-len(stop_times):])
+    hb = [r for r in link.sent if isinstance(r, Heartbeat)]
+    assert hb[-1].status is RobotStatus.STOPPED_BY_TIMEOUT and hb[-1].role is Role.RUNTIME
+    # data returns: the window restarts (contract padding, previous action stop)
+    fr = frame(3, rng)
+    rt.handle(fr, clock())
+    assert not rt.in_failsafe
+    until_command(rt, link, clock)
+    cmd = commands(link)[-1]
+    action, window = Expected(onnx_policy).step(fr, [], [])
+    assert cmd.action == action and cmd.seq == 3
+    np.testing.assert_array_equal(rt.window, window)
+
+
+def test_failsafe_also_covers_a_runtime_that_never_heard_its_firmware(onnx_policy):
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock)
+    clock.advance(2 * TAU + 1e-6)
+    rt.poll(clock())
+    assert commands(link) == [WheelCommand(ROBOT, 0, 0.0, 0.0, -1)]
+
+
+def test_stale_missing_and_poseless_neighbours_are_the_absent_encoding(onnx_policy):
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(5)
+    fr = frame(20, rng)
+    rt.handle(fr, clock())
+    rt.handle(state_near(4, 1, fr.time_s - 1.0, fr, rng), clock())  # far too old
+    until_command(rt, link, clock)
+    alone = Expected(onnx_policy)
+    alone.step(fr, [], [])
+    np.testing.assert_array_equal(rt.window, alone.window.window[0])
+    nb = CONTRACT_V1.feature_slices()
+    assert rt.window[-1, nb["neighbour1_distance"]] == 1.0 and not rt.window[-1, nb["neighbour1_readings"]].any()
+    # no pose: no neighbour geometry and no state broadcast
+    blind = SensorFrame(ROBOT, 21, fr.time_s + TAU, fr.readings_m, (0.0, 0.0, 0.0), pose_valid=False)
+    rt.handle(blind, clock())
+    rt.handle(state_near(4, 21, blind.time_s, fr, rng), clock())
+    assert not any(isinstance(r, NeighbourState) for r in until_command(rt, link, clock))
+    assert rt.window[-1, nb["neighbour1_distance"]] == 1.0
+
+
+def test_frame_seq_going_back_is_a_firmware_restart_and_resets_the_window(onnx_policy):
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(6)
+    for t in (40, 41):
+        rt.handle(frame(t, rng), clock())
+        until_command(rt, link, clock)
+    rt.handle(frame(41, rng), clock())  # duplicate
+    assert rt.stats.frames_old == 1
+    fr = frame(0, rng)
+    rt.handle(fr, clock())
+    until_command(rt, link, clock)
+    action, window = Expected(onnx_policy).step(fr, [], [])
+    assert rt.stats.restarts == 1 and commands(link)[-1].action == action
+    np.testing.assert_array_equal(rt.window, window)
+
+
+def test_max_ticks_stops_the_loop(onnx_policy):
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock, max_ticks=2)
+    rng = np.random.default_rng(7)
+    for t in range(2):
+        assert not rt.stopping
+        rt.handle(frame(t, rng), clock())
+        until_command(rt, link, clock)
+    assert rt.stopping and rt.stats.ticks == 2
+
+
+def test_tick_log_is_one_json_object_per_line_with_inputs_action_latency_and_link_stats(onnx_policy):
+    clock = FakeClock()
+    rt, link, log = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(8)
+    fr = frame(5, rng)
+    rt.handle(fr, clock())
+    rt.handle(state_near(9, 5, fr.time_s, fr, rng), clock())
+    until_command(rt, link, clock)
+    rt.close()
+    entries = log_lines(log)
+    assert [e["event"] for e in entries] == ["tick", "stop", "exit"]
+    tick = entries[0]
+    assert tick["frame_seq"] == 5 and tick["own_min_m"] == pytest.approx(min(r for r in fr.readings_m))
+    assert tick["neighbours"][0]["id"] == 9 and tick["neighbours_used"] == [9]
+    assert tick["action"] == commands(link)[0].action and tick["latency_ms"] > 0
+    assert tick["links"]["firmware"]["sent"] >= 2 and "malformed" in tick["links"]["firmware"]
+    assert entries[1]["reason"] == "exit" and commands(link)[-1].action == -1
+    assert link.closed
+
+
+def test_with_a_neighbour_link_states_go_there_heartbeats_go_on_both_at_1_hz(onnx_policy):
+    clock = FakeClock()
+    firmware, radio = MemoryLink("memory:firmware"), MemoryLink("memory:radio")
+    rt = RobotRuntime(RuntimeConfig(ROBOT), onnx_policy, firmware, radio, clock=clock)
+    rng = np.random.default_rng(15)
+    start = clock()
+    t = 0
+    while clock() < start + 3.5:
+        rt.handle(frame(t, rng), clock())
+        rt.handle(state_near(4, t, t * TAU, frame(t, rng), rng), clock(), from_link="neighbour")
+        t += 1
+        until_command(rt, firmware, clock)
+        clock.advance(TAU - 0.25 * TAU - 0.01)
+    for link in (firmware, radio):
+        beats = [r for r in link.sent if isinstance(r, Heartbeat)]
+        assert [b.seq for b in beats] == [0, 1, 2, 3] and all(b.role is Role.RUNTIME for b in beats)
+    assert not any(isinstance(r, NeighbourState) for r in firmware.sent)
+    assert [r.seq for r in radio.sent if isinstance(r, NeighbourState)] == list(range(t))
+    assert not any(isinstance(r, WheelCommand) for r in radio.sent)
+
+
+# ---- lockstep, stepped by hand ---------------------------------------------------------------
+def test_lockstep_acts_on_the_marker_with_only_this_rounds_states_aged_in_whole_ticks(onnx_policy):
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock, lockstep=True)
+    rng = np.random.default_rng(9)
+    expected = Expected(onnx_policy)
+    for t in range(1, 9):
+        fr = frame(t, rng, time_s=round(t * TAU, 3))
+        rt.handle(fr, clock())
+        assert link.sent[-1] == NeighbourState(ROBOT, t, fr.time_s, fr.pose, fr.readings_m)
+        # robot 2 only every other round; robot 7 served with a latency of t-1 ticks; robot 8
+        # always 3 ticks late: stale, as in the twin (3 * 0.2 > 0.6), also at t = 7 where the
+        # millisecond times differ by 1.4 - 0.8 = 0.5999999999999999
+        states = [state_near(7, 1, round(1 * TAU, 3), fr, rng)]
+        lat = [t - 1]
+        if t % 2:
+            states.append(state_near(2, t, fr.time_s, fr, rng))
+            lat.append(0)
+        if t >= 3:
+            states.append(state_near(8, t - 3, round((t - 3) * TAU, 3), fr, rng))
+            lat.append(3)
+        for s in states:
+            rt.handle(s, clock())
+        rt.handle(Heartbeat(ROBOT, t - 1, Role.BRIDGE), clock())  # not this tick's marker
+        rt.handle(Heartbeat(4, t, Role.BRIDGE), clock())  # another robot's marker
+        assert not commands(link)
+        clock.advance(0.05)
+        rt.handle(Heartbeat(ROBOT, t, Role.BRIDGE), clock())
+        (cmd,) = commands(link)
+        link.sent.clear()
+        action, window = expected.step(fr, states, [k * TAU for k in lat])  # the twin's age arithmetic
+        assert cmd == WheelCommand(ROBOT, t, *CONTRACT_V1.action_table[action], action)
+        np.testing.assert_array_equal(rt.window, window)
+    assert rt.stats.markers == 8 and rt.stats.markers_unmatched == 16
+
+
+def test_lockstep_acts_without_marker_after_the_timeout_and_has_no_silence_failsafe(onnx_policy):
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock, lockstep=True, lockstep_timeout_s=0.7)
+    rng = np.random.default_rng(10)
+    rt.handle(frame(0, rng), clock())
+    clock.advance(0.69)
+    rt.poll(clock())
+    assert not commands(link)
+    clock.now_s = rt.next_deadline_s()
+    rt.poll(clock())
+    assert [c.seq for c in commands(link)] == [0] and commands(link)[0].action >= 0
+    assert rt.stats.lockstep_timeouts == 1
+    clock.advance(5.0)  # a paused bridge: the twin is not moving, no stop is sent
+    rt.poll(clock())
+    assert len(commands(link)) == 1
+
+
+# ---- real links, the loop in a thread --------------------------------------------------------
+@dataclass
+class Bench:
+    """A running RobotRuntime and the fake bridge's end of its firmware link."""
+
+    runtime: RobotRuntime
+    bridge: Link
+    thread: threading.Thread
+    received: list[tuple[float, object]] = field(default_factory=list)
+
+    def expect(self, kind: type, timeout_s: float = 2.0, where=lambda r: True):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            r = self.bridge.recv(max(0.0, deadline - time.monotonic()))
+            if isinstance(r, kind) and where(r):
+                return r
+        raise AssertionError(f"no {kind.__name__} from the runtime within {timeout_s} s")
+
+    def nothing(self, kind: type, for_s: float, where=lambda r: True) -> None:
+        deadline = time.monotonic() + for_s
+        while time.monotonic() < deadline:
+            r = self.bridge.recv(max(0.0, deadline - time.monotonic()))
+            assert not (isinstance(r, kind) and where(r)), f"runtime sent {r}"
+
+
+def _mavlink_pair(key: bytes | None = None) -> tuple[Link, Link]:
+    bridge = open_link("mavlink:udpin:127.0.0.1:0", role="bridge", signing_key=key)
+    port = bridge.local_address[1]
+    runtime = open_link(f"mavlink:udpout:127.0.0.1:{port}", robot_id=ROBOT, role="runtime", signing_key=key)
+    return bridge, runtime
+
+
+def _can_pair() -> tuple[Link, Link]:
+    channel = f"can:virtual:loop-{uuid.uuid4().hex}"
+    bridge = open_link(channel, role="bridge")
+    return bridge, open_link(channel, robot_id=ROBOT, role="runtime")
+
+
+@pytest.fixture
+def bench_factory(onnx_policy) -> Iterator:
+    made: list[Bench] = []
+
+    def make(transport: str = "mavlink", key: bytes | None = None, **config) -> Bench:
+        bridge, link = _mavlink_pair(key) if transport == "mavlink" else _can_pair()
+        rt = RobotRuntime(RuntimeConfig(ROBOT, **config), onnx_policy, link, tick_log=io.StringIO())
+        thread = threading.Thread(target=rt.run, daemon=True)
+        bench = Bench(rt, bridge, thread)
+        made.append(bench)
+        thread.start()
+        # the runtime speaks first (its start-up heartbeat), so a udpin bridge learns its port
+        hb = bench.expect(Heartbeat, 3.0)
+        assert hb.role is Role.RUNTIME and hb.robot_id == ROBOT
+        return bench
+
+    yield make
+    for bench in made:
+        bench.runtime.request_stop()
+        bench.thread.join(5.0)
+        bench.bridge.close()
+        assert not bench.thread.is_alive()
+
+
+@pytest.mark.parametrize("transport", ["mavlink", "can"])
+def test_lockstep_handshake_over_a_real_link_matches_the_contract_and_policy(bench_factory, onnx_policy, transport):
+    bench = bench_factory(transport, lockstep=True)
+    bridge = bench.bridge
+    rng = np.random.default_rng(11)
+    expected = Expected(onnx_policy)
+    sensitive = 0
+    for t in range(5):
+        fr = frame(t, rng, time_s=round(t * TAU, 3))
+        bridge.send(fr)
+        got = bridge.quantise(fr)
+        state = bench.expect(NeighbourState)
+        assert state == bridge.quantise(NeighbourState(ROBOT, t, got.time_s, got.pose, got.readings_m))
+        # relayed states (source = the original sender): 4 fresh, 6 two ticks late, 2 too old
+        relayed = [
+            state_near(4, t, got.time_s, got, rng),
+            state_near(6, max(0, t - 2), round(max(0, t - 2) * TAU, 3), got, rng),
+            state_near(2, 0, 0.0, got, rng) if t >= 4 else None,
+        ]
+        relayed = [s for s in relayed if s is not None]
+        if t == 2:
+            bridge.send(SensorFrame(ROBOT, t, got.time_s, got.readings_m, got.pose))  # a duplicate: ignored
+        for s in relayed:
+            bridge.send(s)
+        if transport == "mavlink" and t == 1:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # garbage: counted, never a crash
+                raw.sendto(b"\xfd\x09garbage-not-mavlink", bridge.peer)
+        bridge.send(Heartbeat(ROBOT, t, Role.BRIDGE))
+        cmd = bench.expect(WheelCommand)
+        quantised = [bridge.quantise(s) for s in relayed]
+        ages = [round((got.time_s - s.time_s) / TAU) * TAU for s in quantised]
+        probe = expected.without_neighbours(got)
+        action, _ = expected.step(got, quantised, ages)
+        sensitive += action != probe
+        assert cmd == bridge.quantise(WheelCommand(ROBOT, t, *CONTRACT_V1.action_table[action], action))
+    assert sensitive, "the neighbour states never changed the action: the test could not fail"
+    np.testing.assert_array_equal(bench.runtime.window, expected.window.window[0])
+    assert bench.runtime.stats.markers == 5 and bench.runtime.stats.frames_old == 1
+    if transport == "mavlink":
+        assert bench.runtime.firmware_link.stats.malformed >= 1
+
+
+@pytest.mark.slow
+def test_failsafe_measured_over_udp_stop_within_two_tau_every_tau_until_frames_return(bench_factory):
+    bench = bench_factory("mavlink")
+    bridge = bench.bridge
+    rng = np.random.default_rng(12)
+    arrivals: list[tuple[float, WheelCommand]] = []
+    stop_collecting = threading.Event()
+
+    def collect() -> None:
+        while not stop_collecting.is_set():
+            r = bridge.recv(0.05)
+            if isinstance(r, WheelCommand):
+                arrivals.append((time.monotonic(), r))
+
+    collector = threading.Thread(target=collect, daemon=True)
+    collector.start()
+    seq = 0
+
+    def feed(n: int) -> float:
+        """Send n frames one tau apart; returns when the last one left."""
+        nonlocal seq
+        sent = 0.0
+        for k in range(n):
+            if k:
+                time.sleep(TAU)
+            bridge.send(frame(seq, rng))
+            sent = time.monotonic()
+            seq += 1
+        return sent
+
+    first_fed = time.monotonic()
+    last_frame = feed(5)
+    time.sleep(max(0.0, last_frame + 1.35 - time.monotonic()))  # the firmware falls silent
+    resumed = time.monotonic()
+    feed(3)
+    time.sleep(TAU)
+    stop_collecting.set()
+    collector.join(2.0)
+
+    fed = [(t, c) for t, c in arrivals if first_fed + 0.05 < t <= last_frame + 0.01]
+    assert len(fed) >= 4 and all(c.action >= 0 for _, c in fed)
+    stops = [(t, c) for t, c in arrivals if c.action == -1 and last_frame < t < resumed + 0.05]
+    assert stops and all(c.is_stop for _, c in stops)
+    first_stop = stops[0][0] - last_frame
+    assert 2 * TAU - 0.01 <= first_stop <= 2 * TAU + 0.1, f"first stop {first_stop * 1000:.0f} ms after the last frame"
+    gaps = np.diff([t for t, _ in stops])
+    assert len(stops) >= 4 and np.all((gaps > TAU - 0.05) & (gaps < TAU + 0.1)), f"stop gaps {gaps}"
+    after = [(t, c) for t, c in arrivals if t > resumed + 0.05]
+    assert after and all(c.action >= 0 for _, c in after), "normal commands must resume when frames return"
+    assert after[0][0] - resumed <= TAU + 0.1
+    print(f"\nfailsafe: first stop {first_stop * 1000:.1f} ms after the last SensorFrame; stop gaps (ms) {np.round(gaps * 1000, 1)}")
+
+
+def test_signing_unsigned_or_forged_frames_and_markers_are_never_acted_on(bench_factory):
+    bench = bench_factory("mavlink", key=KEY, lockstep=True, lockstep_timeout_s=3.0)
+    bridge = bench.bridge
+    rng = np.random.default_rng(13)
+    port = bridge.peer[1]
+    attackers = [
+        open_link(f"mavlink:udpout:127.0.0.1:{port}", role="bridge"),  # unsigned
+        open_link(f"mavlink:udpout:127.0.0.1:{port}", role="bridge", signing_key=WRONG_KEY),
+    ]
+    try:
+        # genuine round 0 works (the test can tell acting from not acting)
+        bridge.send(frame(0, rng))
+        bench.expect(NeighbourState)
+        bridge.send(Heartbeat(ROBOT, 0, Role.BRIDGE))
+        assert bench.expect(WheelCommand).seq == 0
+        # forged SensorFrames: no NeighbourState, no WheelCommand
+        for attacker in attackers:
+            attacker.send(frame(1, rng))
+            attacker.send(Heartbeat(ROBOT, 1, Role.BRIDGE))
+        bench.nothing((NeighbourState, WheelCommand), 0.5)
+        # a genuine frame, then forged markers: the runtime keeps waiting for the real one
+        bridge.send(frame(1, rng))
+        assert bench.expect(NeighbourState).seq == 1
+        for attacker in attackers:
+            attacker.send(Heartbeat(ROBOT, 1, Role.BRIDGE))
+        bench.nothing(WheelCommand, 0.5)
+        bridge.send(Heartbeat(ROBOT, 1, Role.BRIDGE))
+        assert bench.expect(WheelCommand).seq == 1
+        assert bench.runtime.stats.lockstep_timeouts == 0
+        assert bench.runtime.firmware_link.stats.rejected >= 6
+    finally:
+        for attacker in attackers:
+            attacker.close()
+
+
+def test_signing_in_real_time_unsigned_frames_only_ever_get_the_failsafe_stop(bench_factory):
+    bench = bench_factory("mavlink", key=KEY)
+    port = bench.bridge.peer[1]
+    rng = np.random.default_rng(14)
+    with open_link(f"mavlink:udpout:127.0.0.1:{port}", role="bridge") as attacker:
+        deadline = time.monotonic() + 0.8
+        seen: list[WheelCommand] = []
+        t = 0
+        while time.monotonic() < deadline:
+            attacker.send(frame(t, rng))
+            t += 1
+            r = bench.bridge.recv(TAU)
+            if isinstance(r, WheelCommand):
+                seen.append(r)
+    assert seen and all(c.action == -1 and c.is_stop for c in seen)
+    assert bench.runtime.stats.frames == 0 and bench.runtime.firmware_link.stats.rejected >= 3
+
+
+def test_import_runtime_and_running_a_model_never_imports_torch_or_pybullet(policy_model):
+    code = textwrap.dedent(
+        f"""
+        import sys
+        import numpy as np
+        import runtime, runtime.loop, runtime.cli
+        from runtime.links import open_link
+        from runtime.policy import OnnxPolicy
+        from runtime.loop import RobotRuntime, RuntimeConfig
+        from runtime.messages import SensorFrame
+        link = open_link("can:virtual:torchless", robot_id=3)
+        rt = RobotRuntime(RuntimeConfig(3, lockstep=True, lockstep_timeout_s=0.01), OnnxPolicy({str(policy_model)!r}), link)
+        rt.handle(SensorFrame(3, 0, 0.0, (0.1,) * 8, (0.0, 0.0, 0.0)), 0.0)
+        rt.poll(1.0)
+        assert rt.stats.ticks == 1
+        link.close()
+        open_link("mavlink:udpin:127.0.0.1:0", robot_id=3).close()
+        bad = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "pybullet"))
+        print("LOADED", bad)
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "LOADED []" in out.stdout
