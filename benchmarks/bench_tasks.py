@@ -33,25 +33,14 @@ from pathlib import Path  # noqa: E402
 from typing import Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _common import pin_to_one_core  # noqa: E402
 
+from runtime.contract import CONTRACT_V1  # noqa: E402
 from sim_bridge.tasks import TaskSpec, get_task, task_names  # noqa: E402
 
-BODY_DIAMETER_M = 0.07
-STEP_MOVE_M = 0.008  # 40 mm/s for tau = 0.2 s
+BODY_DIAMETER_M = CONTRACT_V1.body_diameter_m
+STEP_MOVE_M = CONTRACT_V1.action_table[1][0] * CONTRACT_V1.tau_s  # one forward tick
 DEFAULT_PAPER = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "paper_results.json"
-
-
-def pin_to_one_core() -> str:
-    """Pin this process to one core it may run on; say what happened."""
-    if not hasattr(os, "sched_setaffinity"):
-        return f"not pinned (os.sched_setaffinity unavailable on {platform.system()})"
-    allowed = sorted(os.sched_getaffinity(0))
-    core = allowed[-1]
-    try:
-        os.sched_setaffinity(0, {core})
-    except OSError as exc:
-        return f"not pinned ({exc})"
-    return f"pinned to CPU core {core} (of {len(allowed)} allowed)"
 
 
 def random_start(n: int, rng: np.random.Generator, diameter_m: float, min_separation_m: float = 0.1) -> np.ndarray:

@@ -22,22 +22,10 @@ import platform  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _common import pin_to_one_core  # noqa: E402
 
 from runtime.contract import CONTRACT_V1  # noqa: E402
 from sim_bridge.twin import Twin, TwinConfig  # noqa: E402
-
-
-def pin_to_one_core() -> str:
-    """Pin this process to one core it may run on; say what happened."""
-    if not hasattr(os, "sched_setaffinity"):
-        return f"not pinned (os.sched_setaffinity unavailable on {platform.system()})"
-    allowed = sorted(os.sched_getaffinity(0))
-    core = allowed[-1]
-    try:
-        os.sched_setaffinity(0, {core})
-    except OSError as exc:
-        return f"not pinned ({exc})"
-    return f"pinned to CPU core {core} (of {len(allowed)} allowed)"
 
 
 def bench(n_robots: int, steps: int, warmup: int, seed: int) -> dict[str, float]:
