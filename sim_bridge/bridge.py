@@ -408,8 +408,9 @@ class Bridge:
         self._snap_w = np.array([row[1] for row in contract.action_table], dtype=np.float64)
         # lockstep relay history: tick -> [n] states the robots sent at that tick
         self._history: dict[int, list[NeighbourState | None]] = {}
-        # real time: tick due -> [(receiver index, state)]
+        # real time: tick due -> [(receiver index, state)]; relays of the current receive round
         self._held: dict[int, list[tuple[int, NeighbourState]]] = {}
+        self._outbox: dict[int, list[NeighbourState]] = {}
 
     # ---- lifetime ------------------------------------------------------------------------------
     def open(self) -> "Bridge":
@@ -693,8 +694,20 @@ class Bridge:
             if lag:
                 self._radio.held += 1
                 self._held.setdefault(self._tick + lag, []).append((i, state))
-            elif self._send(i, state):
-                self._radio.relayed += 1
+            else:
+                self._outbox.setdefault(i, []).append(state)
+
+    def _flush_outbox(self) -> None:
+        """Send the relays gathered in one receive round, receiver by receiver.
+
+        Back to back per receiver: its process wakes once for the batch instead of once per
+        state (on a machine running every runtime, each wake-up can preempt the bridge).
+        """
+        outbox, self._outbox = self._outbox, {}
+        for i, states in outbox.items():
+            for state in states:
+                if self._send(i, state):
+                    self._radio.relayed += 1
 
     # shared ---------------------------------------------------------------------------------------
     def _step(
@@ -803,6 +816,8 @@ class Bridge:
                 continue
             for record in records:
                 self._on_record(k, record)
+        if self._outbox:
+            self._flush_outbox()
 
     def _on_record(self, k: int, record: Record) -> None:
         r = self._robots[k]

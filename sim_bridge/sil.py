@@ -329,9 +329,9 @@ def _robot_report(robot_id: int, logs: list[Path], bridge_robot: dict[str, Any] 
                     latency.append(float(line["latency_ms"]))
                 if isinstance(line.get("response_ms"), (int, float)):
                     response.append(float(line["response_ms"]))
-        # the stop a runtime sends on its way out goes to a bridge that has already finished
-        exit_stops = sum(1 for line in lines if line.get("event") == "stop" and line.get("reason") == "exit")
-        runtime_sent -= exit_stops
+        # commands after the last frame (holds, failsafe and exit stops) went to a bridge that had finished
+        last_tick = max((i for i, line in enumerate(lines) if line.get("event") == "tick"), default=-1)
+        runtime_sent -= sum(1 for line in lines[last_tick + 1:] if line.get("event") in ("hold", "stop"))
         last = lines[-1]
         stats = last.get("stats", {})
         rep.ticks += int(stats.get("ticks", 0))
@@ -512,7 +512,6 @@ class SilRun:
         self._events: dict[int, list[str]] = {}
         self._crashed: list[str] = []
         self._tick = 0
-        self._tick_offset = 0
         self._tick_log: Any = None
         self._stopped = False
         self._interrupted = threading.Event()
