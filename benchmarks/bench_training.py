@@ -16,6 +16,7 @@ Single process, torch threads 1 (the runner's default).  Usage::
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import time
 
@@ -34,7 +35,12 @@ def measure(n_robots: int, batch: int, seconds: float, learn: bool, update_only:
     algo = DoubleDQN(DQNConfig(batch_size=batch, optimizer="adam"), seed=0)
     replay = PrioritizedReplay(50_000, rng=np.random.default_rng(0))
     rng = np.random.default_rng(1)
-    with SwarmEnv(EnvConfig(task="dispersion", n_robots=n_robots, max_steps=10**9, end_on_collision=False)) as env:
+    # a world that never ends an episode: the benchmark measures steps, not episodes
+    endless = EnvConfig(
+        task="dispersion", n_robots=n_robots, max_steps=10**9, end_on_collision=False,
+        diverged_per_robot=math.inf, completed_total=-math.inf,
+    )
+    with SwarmEnv(endless) as env:
         obs, info = env.reset(seed=0)
         # fill the replay so sampling cost is realistic
         while len(replay) < max(batch, 5000):
