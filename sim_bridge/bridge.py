@@ -74,6 +74,7 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
 from runtime.files import atomic_write_text
 from runtime.links import Link, LinkError, open_link
+from runtime.loop import FIRMWARE_TIMEOUT_S
 from runtime.messages import (
     MAX_ROBOT_ID,
     Heartbeat,
@@ -212,7 +213,7 @@ class BridgeConfig:
     stop_when_settled: bool = True
     settle_ticks: int = 10
     settle_distance_m: float = 0.01
-    firmware_timeout_s: float = 0.5
+    firmware_timeout_s: float = FIRMWARE_TIMEOUT_S  # the protocol's watchdog (docs/protocol.md)
     answer_timeout_s: float = 2.0
     join_timeout_s: float = 60.0
     signing_key: bytes | None = None
