@@ -44,6 +44,8 @@ SESSION_TAG_ENV = "SWARM_HIL_SESSION"
 VARIED_MODEL_SEED = 4
 #: seed of a test policy that drives forward whatever it sees (stops are visible)
 FORWARD_MODEL_SEED = 1
+#: how long a stopped process may take to vanish and release its ports before it counts as a leak
+LEAK_GRACE_S = 5.0
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -141,15 +143,19 @@ def _nothing_left_behind(used: Used) -> Iterator[None]:
     yield
     if not sys.platform.startswith("linux"):
         return
-    deadline = time.monotonic() + 3.0
+    # A killed process leaves /proc (its environment unreadable) a moment before the kernel
+    # has closed its sockets, and on a loaded machine that moment can be long: so both the
+    # processes and the ports get the same grace period, and only what outlasts it is a leak.
+    deadline = time.monotonic() + LEAK_GRACE_S
     left = tagged_processes()
-    while left and time.monotonic() < deadline:
+    busy = [p for p in used.ports if not port_is_free(p)]
+    while (left or busy) and time.monotonic() < deadline:
         time.sleep(0.1)
         left = tagged_processes()
+        busy = [p for p in used.ports if not port_is_free(p)]
     for pid, _ in left:  # do not let one leak fail every later test
         with contextlib.suppress(OSError):
             os.kill(pid, signal.SIGKILL)
-    busy = [p for p in used.ports if not port_is_free(p)]
     assert not left, f"processes left behind: {left}"
     assert not busy, f"UDP ports left bound: {busy}"
 
