@@ -32,6 +32,7 @@ __all__ = [
     "preset_names",
     "config_from_mapping",
     "config_to_dict",
+    "check_known_keys",
 ]
 
 
@@ -118,17 +119,29 @@ class TrainConfig:
     runner: RunnerConfig = field(default_factory=RunnerConfig)
     preset: str = "custom"
     notes: str = ""
+    # Overrides of the task's discrepancy parameters for the training *reward* only
+    # (TOML table ``[reward_task_params]``, keys = fields of the task's params dataclass,
+    # e.g. ``sensing_range_m`` of aggregation).  Metrics, episode ends and evaluation keep
+    # the task's own discrepancy.  Empty = the thesis reward exactly.
+    reward_task_params: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.stages:
             raise ConfigError("a training config needs at least one stage")
         object.__setattr__(self, "stages", tuple(self.stages))
+        params = self.reward_task_params
+        if not isinstance(params, Mapping):
+            raise ConfigError(f"reward_task_params must be a table of name = number; got {params!r}")
+        for key, value in params.items():
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"reward_task_params.{key} must be a number; got {value!r}")
+        object.__setattr__(self, "reward_task_params", {str(k): float(v) for k, v in sorted(params.items())})
 
 
 _SECTIONS: dict[str, type] = {"learner": DQNConfig, "replay": ReplayConfig, "runner": RunnerConfig}
 
 
-def _check_keys(data: Mapping[str, Any], valid: list[str], where: str) -> None:
+def check_known_keys(data: Mapping[str, Any], valid: list[str], where: str) -> None:
     for key in data:
         if key not in valid:
             close = difflib.get_close_matches(key, valid, n=1)
@@ -138,11 +151,11 @@ def _check_keys(data: Mapping[str, Any], valid: list[str], where: str) -> None:
 
 def _dataclass_from(cls: type, data: Mapping[str, Any], where: str) -> Any:
     names = [f.name for f in dataclasses.fields(cls)]
-    _check_keys(data, names, where)
+    check_known_keys(data, names, where)
     kwargs = dict(data)
     if cls is DQNConfig and isinstance(kwargs.get("network"), Mapping):
         net_names = [f.name for f in dataclasses.fields(QNetworkConfig)]
-        _check_keys(kwargs["network"], net_names, "learner.network")
+        check_known_keys(kwargs["network"], net_names, "learner.network")
         kwargs["network"] = QNetworkConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in kwargs["network"].items()})
     kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in kwargs.items()}
     try:
@@ -153,8 +166,8 @@ def _dataclass_from(cls: type, data: Mapping[str, Any], where: str) -> Any:
 
 def config_from_mapping(data: Mapping[str, Any], *, preset: str = "custom") -> TrainConfig:
     """Build a TrainConfig from a TOML-shaped mapping, checking every key."""
-    top = ["task", "seed", "notes", "stages", *_SECTIONS]
-    _check_keys(data, top, "top-level")
+    top = ["task", "seed", "notes", "stages", "reward_task_params", *_SECTIONS]
+    check_known_keys(data, top, "top-level")
     if "task" not in data or "stages" not in data:
         raise ConfigError("a training config needs 'task' and at least one [[stages]] table")
     stages = []
@@ -167,6 +180,7 @@ def config_from_mapping(data: Mapping[str, Any], *, preset: str = "custom") -> T
         seed=int(data.get("seed", 0)),
         notes=str(data.get("notes", "")),
         preset=preset,
+        reward_task_params=data.get("reward_task_params", {}),
         **sections,
     )
 
@@ -183,6 +197,8 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
             }
         if isinstance(value, (list, tuple)):
             return [plain(v) for v in value]
+        if isinstance(value, Mapping):
+            return {k: plain(v) for k, v in value.items()}
         return value
 
     out = plain(config)

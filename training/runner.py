@@ -57,10 +57,10 @@ from runtime.errors import ConfigError
 from runtime.files import atomic_output, atomic_write_text
 from sim_bridge.env import EnvConfig, SwarmEnv
 from sim_bridge.rewards import RewardConfig, thesis_reward
-from sim_bridge.tasks import get_task
+from sim_bridge.tasks import TaskSpec, get_task
 from sim_bridge.twin import TwinConfig
 from training.algorithm import DoubleDQN
-from training.config import TrainConfig, config_from_mapping, config_to_dict
+from training.config import TrainConfig, check_known_keys, config_from_mapping, config_to_dict
 from training.exploration import boltzmann_action, epsilon_greedy_action, linear_temperature
 from training.replay import PrioritizedReplay, linear_beta
 
@@ -103,6 +103,19 @@ class EpisodeMetrics:
 def episode_seed(run_seed: int, stage: int, episode: int) -> int:
     """The environment seed of one episode: independent of everything that ran before it."""
     return int(np.random.SeedSequence([run_seed, stage, episode]).generate_state(1)[0])
+
+
+def reward_task(task: TaskSpec, overrides: dict[str, float]) -> TaskSpec | None:
+    """``task`` with its params updated by ``overrides`` (None when there are none).
+
+    Unknown parameter names are refused with the task's valid ones.
+    """
+    if not overrides:
+        return None
+    check_known_keys(overrides, [f.name for f in dataclasses.fields(task.params)], f"{task.name} reward_task_params")
+    kinds = {f.name: type(getattr(task.params, f.name)) for f in dataclasses.fields(task.params)}
+    values = {k: kinds[k](v) if kinds[k] in (int, float) else v for k, v in overrides.items()}
+    return dataclasses.replace(task, params=dataclasses.replace(task.params, **values))
 
 
 class Trainer:
@@ -148,6 +161,7 @@ class Trainer:
         self._envs: dict[tuple[int, int, str], SwarmEnv] = {}
         task = get_task(config.task)
         self.reward_config = RewardConfig(moving_penalty=task.moving_penalty, collision_penalty=task.collision_penalty)
+        self.reward_task = reward_task(task, config.reward_task_params)
         if resume:
             self._load_checkpoint()
 
@@ -239,11 +253,16 @@ class Trainer:
             else:
                 actions = epsilon_greedy_action(q, temperature, self.explore_rng)
             alive = info["alive"]
+            prev_positions = info["poses"][:, :2]
             next_obs, terminated, truncated, info = env.step(actions)
-            reward = thesis_reward(
-                info["discrepancy"], info["discrepancy_prev"], info["discrepancy_only_moved"],
-                info["moved"], info["collided"], self.reward_config,
-            )  # [n]
+            if self.reward_task is None:  # the thesis reward from the task's own discrepancy
+                d_now, d_prev, d_only_moved = info["discrepancy"], info["discrepancy_prev"], info["discrepancy_only_moved"]
+            else:  # same formula, discrepancy with the preset's reward_task_params
+                positions = info["poses"][:, :2]
+                d_now = self.reward_task.discrepancy(positions)
+                d_prev = self.reward_task.discrepancy(prev_positions)
+                d_only_moved = self.reward_task.discrepancy_only_moved(prev_positions, positions)
+            reward = thesis_reward(d_now, d_prev, d_only_moved, info["moved"], info["collided"], self.reward_config)  # [n]
             live = np.flatnonzero(alive)
             self.replay.add_batch(obs[live], actions[live], reward[live], next_obs[live], np.full(live.size, terminated))
             beta = linear_beta((episode + t / stage.steps_per_episode) / stage.episodes, cfg.replay.beta_start, cfg.replay.beta_end)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import dataclasses
 import os
 import signal
@@ -28,7 +29,8 @@ from training.config import (
     preset_names,
 )
 from training.algorithm import DQNConfig
-from training.runner import METRIC_FIELDS, Trainer
+from training.runner import METRIC_FIELDS, Trainer, reward_task
+from sim_bridge.tasks import get_task
 
 TASK_SIZES = {"dispersion": (2, 3), "square_lattice": (4, 6), "aggregation": (2, 3), "chain": (3, 4)}
 
@@ -195,3 +197,48 @@ def test_square_lattice_refuses_an_unusable_stage_size(tmp_path):
     )
     with pytest.raises(ConfigError, match="7"):
         Trainer(cfg, tmp_path / "sq")
+
+
+def test_reward_task_params_reread_the_discrepancy_only_beyond_the_thesis_range():
+    # aggregation with x = 100 m: every robot counts and min(x, d_max) = d_max, so moving
+    # toward the swarm pays even when the farthest robot is out of the thesis' 0.5 m
+    thesis = get_task("aggregation")
+    wide = reward_task(thesis, {"sensing_range_m": 100.0})
+    assert reward_task(thesis, {}) is None
+    close = np.array([[0.0, 0.0], [0.12, 0.0], [0.0, 0.2], [0.15, 0.15]])  # all within 0.5 m
+    np.testing.assert_array_equal(wide.discrepancy(close), thesis.discrepancy(close))
+    spread = np.array([[0.0, 0.0], [0.3, 0.0], [1.2, 0.0]])
+    toward = spread.copy()
+    toward[0, 0] += 0.008  # robot 0 drives 8 mm toward the others
+    gain_thesis = thesis.discrepancy(spread)[0] - thesis.discrepancy_only_moved(spread, toward)[0]
+    gain_wide = wide.discrepancy(spread)[0] - wide.discrepancy_only_moved(spread, toward)[0]
+    assert gain_thesis == 0.0 and gain_wide > 0.0  # flat for the thesis' x, a signal for the wide one
+
+
+def test_reward_task_params_change_the_reward_not_the_episode(tmp_path):
+    base = dataclasses.replace(
+        tiny_config("aggregation", episodes=1, steps=30),
+        stages=(StageConfig(robots=3, episodes=1, steps_per_episode=30, initial_temperature=5.0, learning_rate=1e-3),),
+        runner=RunnerConfig(end_on_collision=False, min_replay_before_learning=10_000),  # no update: same actions
+    )
+    plain = Trainer(base, tmp_path / "plain")
+    plain.run()
+    wide = Trainer(dataclasses.replace(base, reward_task_params={"sensing_range_m": 100.0}), tmp_path / "wide")
+    wide.run()
+    rows_plain, rows_wide = _rows_without_wall(tmp_path / "plain" / "metrics.csv"), _rows_without_wall(tmp_path / "wide" / "metrics.csv")
+    for key in ("mean_dt_per_robot", "min_dt_per_robot", "max_dt_per_robot", "steps", "end_reason"):
+        assert rows_plain[0][key] == rows_wide[0][key]
+    n = len(plain.replay)
+    assert n == len(wide.replay) == 90
+    np.testing.assert_array_equal(plain.replay._action[:n], wide.replay._action[:n])
+    assert not np.array_equal(plain.replay._reward[:n], wide.replay._reward[:n])
+    saved = torch.load(tmp_path / "wide" / "model.pt", weights_only=True)
+    assert json.loads(saved["config_json"])["reward_task_params"] == {"sensing_range_m": 100.0}
+
+
+def test_unknown_reward_task_params_are_named(tmp_path):
+    cfg = dataclasses.replace(tiny_config("aggregation"), reward_task_params={"sensing_range": 1.0})
+    with pytest.raises(ConfigError, match="'sensing_range'.*did you mean 'sensing_range_m'"):
+        Trainer(cfg, tmp_path / "x")
+    with pytest.raises(ConfigError, match="reward_task_params.sensing_range_m must be a number"):
+        dataclasses.replace(tiny_config("aggregation"), reward_task_params={"sensing_range_m": "far"})
