@@ -38,7 +38,7 @@ overran the period are counted (``overruns``).
 Episode end and figures follow the evaluation protocol (``training/evaluate.py``):
 ``max_steps`` ticks, or *settled* (no robot centre moved more than ``settle_distance_m``
 over ``settle_ticks`` ticks; ``steps_to_end`` is the last tick with motion), collisions
-are contact onsets.  :class:`EpisodeMonitor` is that definition for positions streams.
+are contact onsets.  :class:`sim_bridge.episode.EpisodeMonitor` is that one definition, shared with ``swarm-eval``.
 
 Departures and choices:
 
@@ -86,6 +86,7 @@ from runtime.messages import (
     WheelCommand,
 )
 from sim_bridge.env import EnvConfig, SwarmEnv, evaluation_seed
+from sim_bridge.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
 from sim_bridge.faults import FaultProfile, load_fault_profile
 from sim_bridge.tasks import get_task
 from sim_bridge.twin import MAX_ROBOTS, MIN_ROBOTS
@@ -211,8 +212,8 @@ class BridgeConfig:
     seed: int = 0
     max_steps: int = 200
     stop_when_settled: bool = True
-    settle_ticks: int = 10
-    settle_distance_m: float = 0.01
+    settle_ticks: int = SETTLE_TICKS
+    settle_distance_m: float = SETTLE_DISTANCE_M
     firmware_timeout_s: float = FIRMWARE_TIMEOUT_S  # the protocol's watchdog (docs/protocol.md)
     answer_timeout_s: float = 2.0
     join_timeout_s: float = 60.0
@@ -260,61 +261,7 @@ class BridgeConfig:
 
     def env_config(self) -> EnvConfig:
         """The evaluation protocol's episode: never ends on collision, completion or divergence."""
-        return EnvConfig(
-            task=self.task,
-            n_robots=self.n_robots,
-            max_steps=self.max_steps,
-            faults=self.faults,
-            end_on_collision=False,
-            diverged_per_robot=math.inf,
-            completed_total=-math.inf,
-        )
-
-
-# ---- the evaluation protocol's bookkeeping ------------------------------------------------------
-class EpisodeMonitor:
-    """Contact onsets and the settled rule of ``training/evaluate.py``, for a stream of positions."""
-
-    def __init__(self, contract: Contract = CONTRACT_V1, settle_ticks: int = 10, settle_distance_m: float = 0.01) -> None:
-        self.contract = contract
-        self.settle_ticks = settle_ticks
-        self.settle_distance_m = settle_distance_m
-        self.collisions = 0
-        self.settled = False
-        self.steps_to_end: int | None = None
-        self._history: list[np.ndarray] = []
-        self._touching: set[tuple[int, int]] = set()
-
-    def start(self, positions: np.ndarray) -> None:
-        self._history = [np.array(positions, dtype=np.float64)[:, :2]]
-        self._touching = set()
-        self.collisions = 0
-        self.settled = False
-        self.steps_to_end = None
-
-    def update(self, tick: int, positions: np.ndarray) -> bool:
-        """Record positions after step ``tick`` (1-based); True when the swarm has just settled."""
-        pos = np.array(positions, dtype=np.float64)[:, :2]
-        self._history.append(pos)
-        if len(self._history) > self.settle_ticks + 1:
-            del self._history[0]
-        pairs = self.contact_pairs(pos)
-        self.collisions += len(pairs - self._touching)
-        self._touching = pairs
-        if tick >= self.settle_ticks and not self.settled:
-            span = np.asarray(self._history)
-            drift = float(np.linalg.norm(span - span[0], axis=2).max())
-            if drift <= self.settle_distance_m:
-                self.settled = True
-                self.steps_to_end = tick - self.settle_ticks
-                return True
-        return False
-
-    def contact_pairs(self, positions: np.ndarray) -> set[tuple[int, int]]:
-        gap = positions[:, None, :] - positions[None, :, :]
-        dist = np.sqrt((gap**2).sum(-1))
-        i, j = np.nonzero(np.triu(dist <= self.contract.body_diameter_m + 1e-4, k=1))
-        return set(zip(i.tolist(), j.tolist()))
+        return evaluation_env_config(self.task, self.n_robots, self.max_steps, self.faults)
 
 
 @dataclass(frozen=True)
@@ -618,7 +565,6 @@ class Bridge:
         next_heartbeat = tick_start
         self._send_frames(tick_start)
         while not self._stop.is_set():
-            t = self._tick
             boundary = tick_start + tau
             while True:
                 now = time.monotonic()

@@ -5,15 +5,11 @@ For each swarm size n, ``tests`` episodes from random starts (max pairwise dista
 **settled** or at ``max_steps``.
 
 Settled (our definition; the thesis says "all the agents stop moving around and
-settle down at a particular position"): over the last ``settle_ticks`` ticks (10 ticks
-= 2 s) no robot's centre has moved more than ``settle_distance_m`` (1 cm) away from
-where it was at the start of that span.  Rotating on the spot counts as settled:
-position is what the tasks measure.  *Steps to end* is the tick at which the swarm
-last moved (detection tick minus ``settle_ticks``), or ``max_steps`` if it never
-settled.
-
-Collisions: contact onsets, i.e. a robot pair that touches at tick t but did not at
-t-1 counts once.  Evaluation never ends an episode on a collision (training does).
+settle down at a particular position") and collisions (contact onsets) are defined once
+in :mod:`sim_bridge.episode`, shared with the SIL bridge: no robot's centre moved more
+than 1 cm over 10 ticks (2 s), rotating on the spot counts as settled, *steps to end* is
+the tick at which the swarm last moved (``max_steps`` if it never settled).  Evaluation
+never ends an episode on a collision (training does).
 
 The policy is anything with ``q_values(windows [B, 4, 33]) -> [B, 5]``: a torch
 model (``.pt``) or, with the export issue, an ONNX model (no torch needed).
@@ -23,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, Sequence
@@ -32,7 +27,8 @@ import numpy as np
 
 from runtime.errors import ConfigError
 from runtime.files import atomic_write_text
-from sim_bridge.env import EnvConfig, SwarmEnv, evaluation_seed
+from sim_bridge.env import SwarmEnv, evaluation_seed
+from sim_bridge.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
 from sim_bridge.tasks import get_task
 
 __all__ = ["EvalConfig", "EvalRow", "TestResult", "evaluate", "paper_rows", "format_table", "QPolicy", "PAPER_RESULTS"]
@@ -60,8 +56,8 @@ class EvalConfig:
     seed: int = 0
     faults: str = "none"
     max_steps: int = 1000
-    settle_ticks: int = 10
-    settle_distance_m: float = 0.01
+    settle_ticks: int = SETTLE_TICKS
+    settle_distance_m: float = SETTLE_DISTANCE_M
     snapshots: int = 5
 
 
@@ -100,54 +96,24 @@ def paper_rows(task: str) -> dict[int, dict[str, float]]:
 
 def run_test(policy: QPolicy, config: EvalConfig, n: int, test: int, *, record: bool = False) -> TestResult:
     seed = evaluation_seed(config.seed, n, test)
-    env_cfg = EnvConfig(
-        task=config.task,
-        n_robots=n,
-        max_steps=config.max_steps,
-        faults=config.faults,
-        end_on_collision=False,
-        diverged_per_robot=math.inf,
-        completed_total=-math.inf,
-    )
-    with SwarmEnv(env_cfg) as env:
+    with SwarmEnv(evaluation_env_config(config.task, n, config.max_steps, config.faults)) as env:
         obs, info = env.reset(seed=seed)
         initial = info["discrepancy_per_robot"]
-        history = [info["poses"][:, :2].copy()]
+        monitor = EpisodeMonitor(env.contract, config.settle_ticks, config.settle_distance_m)
+        monitor.start(info["poses"])
         traj = [info["poses"].tolist()] if record else []
         actions_log: list[list[int]] = []
-        touching: set[tuple[int, int]] = set()
-        collisions = 0
-        settled = False
-        steps_to_end = config.max_steps
         for t in range(1, config.max_steps + 1):
             actions = np.argmax(policy.q_values(obs), axis=1).astype(np.int64)
             obs, _, truncated, info = env.step(actions)
-            pos = info["poses"][:, :2]
-            history.append(pos.copy())
             if record:
                 traj.append(info["poses"].tolist())
                 actions_log.append(actions.tolist())
-            pairs = _contact_pairs(pos, env.contract.body_diameter_m)
-            collisions += len(pairs - touching)
-            touching = pairs
-            if t >= config.settle_ticks:
-                span = np.asarray(history[-config.settle_ticks - 1 :])
-                drift = np.linalg.norm(span - span[0], axis=2).max()
-                if drift <= config.settle_distance_m:
-                    settled = True
-                    steps_to_end = t - config.settle_ticks
-                    break
-            if truncated:
+            if monitor.update(t, info["poses"]) or truncated:
                 break
         final = info["discrepancy_per_robot"]
-    return TestResult(n, test, seed, initial, final, collisions, steps_to_end, settled, actions_log, traj)
-
-
-def _contact_pairs(positions: np.ndarray, diameter_m: float) -> set[tuple[int, int]]:
-    gap = positions[:, None, :] - positions[None, :, :]
-    dist = np.sqrt((gap**2).sum(-1))
-    i, j = np.nonzero(np.triu(dist <= diameter_m + 1e-4, k=1))
-    return set(zip(i.tolist(), j.tolist()))
+    steps_to_end = monitor.steps_to_end if monitor.settled else config.max_steps
+    return TestResult(n, test, seed, initial, final, monitor.collisions, steps_to_end, monitor.settled, actions_log, traj)
 
 
 def evaluate(policy: QPolicy, config: EvalConfig, *, figures_dir: Path | None = None) -> tuple[list[EvalRow], list[TestResult]]:

@@ -236,7 +236,6 @@ class Trainer:
         cfg = self.config
         stage = cfg.stages[stage_idx]
         runner = cfg.runner
-        t0 = time.monotonic()
         temperature = linear_temperature(stage.initial_temperature, episode, stage.episodes)
         profiles = runner.fault_profiles
         profile = profiles[int(self.explore_rng.integers(len(profiles)))] if len(profiles) > 1 else profiles[0]
