@@ -878,14 +878,5 @@ def _from_robot(robot_id: int) -> Callable[[Record], bool]:
 
 def _fileno(link: Link) -> int | None:
     """A file descriptor that is readable when ``link`` has traffic, or None (then the bridge polls)."""
-    bus = getattr(link, "bus", None)
-    if bus is not None:
-        with contextlib.suppress(Exception):
-            fd = int(bus.fileno())
-            return fd if fd >= 0 else None
-        return None
-    sock = getattr(link, "_sock", None)  # MavlinkLink: no public fileno yet (reported)
-    if sock is not None:
-        with contextlib.suppress(Exception):
-            return int(sock.fileno())
-    return None
+    fd = link.fileno()
+    return fd if fd >= 0 else None

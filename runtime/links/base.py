@@ -155,6 +155,16 @@ class Link:
             out.append(record)
         return out
 
+    def fileno(self) -> int:
+        """A descriptor that ``select`` reports readable when frames arrive, or -1 if none.
+
+        -1 means the transport has no descriptor (python-can's ``virtual`` bus): poll with
+        ``recv(timeout_s)`` instead.  A wake-up may carry several records (and a link may
+        hold decoded records of an earlier read), so drain with :meth:`recv_all`.
+        """
+        self._check_open()
+        return self._fileno()
+
     def close(self) -> None:
         with self._close_lock:
             if self._closed:
@@ -204,3 +214,6 @@ class Link:
 
     def _close(self) -> None:
         pass
+
+    def _fileno(self) -> int:
+        return -1

@@ -391,6 +391,13 @@ class CanLink(Link):
             with self._stats_lock:
                 self.stats.malformed += lost
 
+    def _fileno(self) -> int:
+        try:
+            fd = int(self._bus.fileno())
+        except NotImplementedError:  # python-can's default: the interface has no descriptor
+            return -1
+        return fd if fd >= 0 else -1
+
     def _close(self) -> None:
         try:
             self._bus.shutdown()

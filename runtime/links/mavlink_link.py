@@ -378,6 +378,13 @@ class MavlinkLink(Link):
         self._queue.extend(self.codec.feed(data))
         return True
 
+    def _fileno(self) -> int:
+        if self._sock is not None:
+            return self._sock.fileno()
+        if self._serial is not None:
+            return int(self._serial.fileno())
+        return -1
+
     def _close(self) -> None:
         if self._sock is not None:
             self._sock.close()

@@ -158,6 +158,21 @@ def test_recv_returns_none_after_the_timeout_when_nothing_comes(pair: LinkPair) 
     assert time.monotonic() - start < 0.5
 
 
+def test_fileno_is_readable_when_a_frame_arrives_or_minus_one(pair: LinkPair) -> None:
+    import selectors
+
+    fd = pair.runtime.fileno()
+    assert isinstance(fd, int) and fd >= -1
+    if fd == -1:  # no descriptor (python-can virtual): the caller polls; recv still works
+        round_trip(pair.firmware, pair.runtime, sensor_frame())
+        return
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        pair.firmware.send(sensor_frame())
+        assert sel.select(RECV_TIMEOUT_S), "fileno() did not become readable when a frame arrived"
+    assert_same(pair.runtime.recv(RECV_TIMEOUT_S), pair.firmware.quantise(sensor_frame()))
+
+
 def test_closing_twice_is_fine_and_a_closed_link_refuses_use(pair: LinkPair) -> None:
     pair.firmware.close()
     pair.firmware.close()
@@ -166,6 +181,8 @@ def test_closing_twice_is_fine_and_a_closed_link_refuses_use(pair: LinkPair) -> 
         pair.firmware.send(sensor_frame())
     with pytest.raises(LinkClosedError):
         pair.firmware.recv(0.0)
+    with pytest.raises(LinkClosedError):
+        pair.firmware.fileno()
 
 
 # ---- faults -----------------------------------------------------------------------------------
