@@ -47,6 +47,13 @@ def test_thirty_percent_neighbour_message_loss_is_applied_and_every_robot_keeps_
     assert heard == radio["relayed"]
     assert all(r.ticks == 30 and r.dropped == 0 and r.lockstep_timeouts == 0 for r in report.robots)
     assert all(a == 5 for a in s["answered"])
+    # a lost state leaves the previous one in use, in the runtime as in the training
+    # environment, so lockstep SIL under loss equals the in-process run tick for tick
+    ref = run_test(OnnxPolicy(varied_model), EvalConfig(task="dispersion", seed=3, faults=str(profile), max_steps=30), 5, 0,
+                   record=True)
+    assert len(ref.actions) >= 10
+    assert s["actions"][: len(ref.actions)] == ref.actions
+    np.testing.assert_array_equal(np.asarray(s["trajectory"])[: len(ref.trajectory)], np.asarray(ref.trajectory))
 
 
 def test_200_ms_latency_delivers_states_one_tick_old_and_matches_the_in_process_run(varied_model, used, tmp_path):

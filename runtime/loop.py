@@ -18,8 +18,14 @@ after the next tick was due, or a tick skipped because the loop stalled, is a de
 Lockstep mode (``lockstep=True``, SIL only).  On SensorFrame(t) the runtime sends its
 NeighbourState(t) at once; it acts when the bridge's round marker arrives (a
 ``Heartbeat(role=BRIDGE, robot_id=me, seq=t)`` on the firmware link), or after
-``lockstep_timeout_s`` without one, using exactly the neighbour states delivered since its
-previous step.  The WheelCommand carries seq t.
+``lockstep_timeout_s`` without one.  The WheelCommand carries seq t.
+
+Neighbour states, both modes: the runtime keeps the newest state heard from each neighbour
+(by ``time_s``, then ``seq``) and hands all of them, with their ages, to the contract's
+feature function, which drops the stale ones (older than ``max_message_age_s``).  A lost
+message therefore leaves the previous state in use, one tick older; the training
+environment (:class:`sim_bridge.env.SwarmEnv`) applies the same rule, so lockstep SIL under
+message loss equals the in-process run too.
 
 Failsafes.  Real-time: no SensorFrame for more than 2 tau (also right after start) ->
 a stop command (0 m/s, 0 rad/s, action -1) at once and every tau after it, until frames
@@ -219,8 +225,7 @@ class RobotRuntime:
         self._unused = False  # real time: the latest frame has not been acted on
         self._pending: _Received | None = None  # lockstep: frame waiting for its marker
         self._marker_deadline_s = math.inf
-        self._held: dict[int, _Received] = {}  # real time: latest state per neighbour
-        self._round: dict[int, _Received] = {}  # lockstep: states delivered since the last step
+        self._held: dict[int, _Received] = {}  # the newest state heard from each neighbour
         self._last_command: WheelCommand | None = None
         self._failsafe = False
         self._next_stop_s = math.inf
@@ -316,7 +321,7 @@ class RobotRuntime:
         now = self.clock() if now_s is None else now_s
         received = _Received(frame, now)
         if neighbours is None:
-            states = list(self._held.values()) if not self.config.lockstep else list(self._round.values())
+            states = list(self._held.values())
         else:
             states = [_Received(s, now) for s in neighbours]
         return self._act(received, states, now, trigger="step", trigger_rx_s=now)
@@ -466,10 +471,9 @@ class RobotRuntime:
         if state.robot_id == self.config.robot_id:
             return  # our own state heard back
         self.stats.neighbour_states += 1
-        for table in (self._held, self._round) if self.config.lockstep else (self._held,):
-            old = table.get(state.robot_id)
-            if old is None or (state.time_s, state.seq) >= (old.record.time_s, old.record.seq):
-                table[state.robot_id] = received
+        old = self._held.get(state.robot_id)
+        if old is None or (state.time_s, state.seq) >= (old.record.time_s, old.record.seq):
+            self._held[state.robot_id] = received
 
     def _on_heartbeat(self, hb: Heartbeat, now: float, from_link: str) -> None:
         self.stats.heartbeats += 1
@@ -494,8 +498,7 @@ class RobotRuntime:
         assert pending is not None
         self._pending = None
         self._marker_deadline_s = math.inf
-        states = list(self._round.values())
-        self._round.clear()
+        states = list(self._held.values())
         self._act(pending, states, now, trigger=trigger, trigger_rx_s=trigger_rx_s)
 
     def _timer_tick(self, now: float) -> None:
@@ -555,7 +558,6 @@ class RobotRuntime:
         self._marker_deadline_s = math.inf
         if forget_neighbours:  # a restarted firmware may have a new time base
             self._held.clear()
-            self._round.clear()
 
     def _broadcast_state(self, frame: SensorFrame) -> None:
         if not frame.pose_valid:

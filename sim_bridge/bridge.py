@@ -49,9 +49,9 @@ Departures and choices:
 * On CAN each robot has its own bus (like a robot's own CAN bus); the bridge hears its
   own multicast relays back and drops them by sender (``stats.filtered``).  CAN has no
   signing: a process on a robot's bus can command it.
-* The in-process environment forgets a neighbour whose message was lost this tick; a
-  runtime may keep the last state while it is fresh (the protocol lets it).  Lockstep SIL
-  equals in-process under the ``none`` profile and under pure latency, not under loss.
+* The runtime and the in-process environment both keep the newest state delivered from
+  each neighbour until the contract calls it stale, so lockstep SIL equals in-process under
+  ``none``, under latency and under message loss (hil_tests/test_faults.py).
 """
 
 from __future__ import annotations

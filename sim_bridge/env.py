@@ -20,7 +20,9 @@ D_i(t-1, t), ``moved`` (commanded a motion), ``collided``.
 Observation pipeline, per tick, exactly what firmware and the radio would give a
 robot: ray distances from the twin -> sensor faults -> the contract's 1 cm grid
 -> normalised readings; each robot broadcasts (pose, readings); the fault model
-decides which broadcasts reach whom and how late; the contract's one function
+decides which broadcasts reach whom and how late; each robot keeps the newest broadcast
+delivered from each neighbour (a lost one leaves the previous in use, one tick older,
+until the contract's age limit drops it: what ``swarm-runtime`` does); the contract's one function
 :func:`runtime.contract.build_step_features` builds each robot's step block, and
 :class:`runtime.contract.ObservationWindow` keeps the 4-step window.
 """
@@ -130,6 +132,11 @@ class SwarmEnv:
         # ring buffers of what each robot broadcast at recent ticks (latency serves older ones)
         self._sent_pose = np.zeros((history, n, 3))
         self._sent_readings = np.zeros((history, n, contract.n_sensors), dtype=np.float32)
+        # what each receiver holds of each sender: the newest broadcast it was delivered
+        # (a robot keeps a neighbour's last state until the contract calls it stale)
+        self._held_pose = np.zeros((n, n, 3))
+        self._held_readings = np.zeros((n, n, contract.n_sensors), dtype=np.float32)
+        self._held_sent_tick = np.full((n, n), -1, dtype=np.int64)  # -1: nothing held
         self._fault_rng = np.random.default_rng(0)
         self._tick = 0
         self._prev_actions = np.zeros(n, dtype=np.int64)
@@ -160,6 +167,7 @@ class SwarmEnv:
         self._tick = 0
         self._prev_actions[:] = Action.STOP
         self._window.reset()
+        self._held_sent_tick[:] = -1
         self._discrepancy = self.task.discrepancy(self.twin.positions)
         self._needs_reset = False
         self._ended = False
@@ -305,11 +313,21 @@ class SwarmEnv:
         delivered, latency = self.faults.deliveries(poses[:, :2], self._tick, self._fault_rng)
         # a message older than the episode does not exist
         delivered &= latency <= self._tick
-        src_slot = (self._tick - latency) % self._sent_pose.shape[0]  # [receiver, sender]
-        senders = np.broadcast_to(np.arange(n), (n, n))
-        nb_pose = self._sent_pose[src_slot, senders]  # [n, n, 3]
-        nb_readings = self._sent_readings[src_slot, senders]  # [n, n, 8]
-        ages = np.where(delivered, latency * self.contract.tau_s, np.nan)
+        # keep the newest delivered broadcast per (receiver, sender), as the runtime does; a
+        # lost, out-of-range or late message leaves the last one held, with its growing age
+        sent_tick = self._tick - latency
+        newer = delivered & (sent_tick > self._held_sent_tick)  # [receiver, sender]
+        if newer.any():
+            recv, send = np.nonzero(newer)
+            slot_of = sent_tick[recv, send] % self._sent_pose.shape[0]
+            self._held_pose[recv, send] = self._sent_pose[slot_of, send]
+            self._held_readings[recv, send] = self._sent_readings[slot_of, send]
+            self._held_sent_tick[recv, send] = sent_tick[recv, send]
+        held = self._held_sent_tick >= 0
+        nb_pose = self._held_pose  # [n, n, 3]
+        nb_readings = self._held_readings  # [n, n, 8]
+        # the contract drops states older than its age limit (absent-neighbour encoding)
+        ages = np.where(held, (self._tick - self._held_sent_tick) * self.contract.tau_s, np.nan)
         sensing = TickSensing(
             self._tick, np.asarray(distances, dtype=np.float64).copy(), poses.copy(),
             self.faults.robot_alive(self._tick), delivered.copy(), latency.copy(),

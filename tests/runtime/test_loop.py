@@ -322,27 +322,32 @@ def test_with_a_neighbour_link_states_go_there_heartbeats_go_on_both_at_1_hz(onn
 
 
 # ---- lockstep, stepped by hand ---------------------------------------------------------------
-def test_lockstep_acts_on_the_marker_with_only_this_rounds_states_aged_in_whole_ticks(onnx_policy):
+def test_lockstep_acts_on_the_marker_with_the_newest_state_of_each_neighbour_aged_in_whole_ticks(onnx_policy):
     clock = FakeClock()
     rt, link, _ = make_runtime(onnx_policy, clock, lockstep=True)
     rng = np.random.default_rng(9)
     expected = Expected(onnx_policy)
+    last_of_2 = None  # (state, tick sent): robot 2 talks every other round
     for t in range(1, 9):
         fr = frame(t, rng, time_s=round(t * TAU, 3))
         rt.handle(fr, clock())
         assert link.sent[-1] == NeighbourState(ROBOT, t, fr.time_s, fr.pose, fr.readings_m)
-        # robot 2 only every other round; robot 7 served with a latency of t-1 ticks; robot 8
-        # always 3 ticks late: stale, as in the twin (3 * 0.2 > 0.6), also at t = 7 where the
-        # millisecond times differ by 1.4 - 0.8 = 0.5999999999999999
-        states = [state_near(7, 1, round(1 * TAU, 3), fr, rng)]
-        lat = [t - 1]
+        # robot 7 served with a latency of t-1 ticks; robot 8 always 3 ticks late: stale, as
+        # in the twin (3 * 0.2 > 0.6), also at t = 7 where the millisecond times differ by
+        # 1.4 - 0.8 = 0.5999999999999999
+        arriving = [state_near(7, 1, round(1 * TAU, 3), fr, rng)]
+        used, lat = [arriving[0]], [t - 1]
         if t % 2:
-            states.append(state_near(2, t, fr.time_s, fr, rng))
-            lat.append(0)
+            last_of_2 = (state_near(2, t, fr.time_s, fr, rng), t)
+            arriving.append(last_of_2[0])
+        if last_of_2 is not None:  # a round without robot 2's message keeps its last state, one tick older
+            used.append(last_of_2[0])
+            lat.append(t - last_of_2[1])
         if t >= 3:
-            states.append(state_near(8, t - 3, round((t - 3) * TAU, 3), fr, rng))
+            arriving.append(state_near(8, t - 3, round((t - 3) * TAU, 3), fr, rng))
+            used.append(arriving[-1])
             lat.append(3)
-        for s in states:
+        for s in arriving:
             rt.handle(s, clock())
         rt.handle(Heartbeat(ROBOT, t - 1, Role.BRIDGE), clock())  # not this tick's marker
         rt.handle(Heartbeat(4, t, Role.BRIDGE), clock())  # another robot's marker
@@ -351,7 +356,7 @@ def test_lockstep_acts_on_the_marker_with_only_this_rounds_states_aged_in_whole_
         rt.handle(Heartbeat(ROBOT, t, Role.BRIDGE), clock())
         (cmd,) = commands(link)
         link.sent.clear()
-        action, window = expected.step(fr, states, [k * TAU for k in lat])  # the twin's age arithmetic
+        action, window = expected.step(fr, used, [k * TAU for k in lat])  # the twin's age arithmetic
         assert cmd == WheelCommand(ROBOT, t, *CONTRACT_V1.action_table[action], action)
         np.testing.assert_array_equal(rt.window, window)
     assert rt.stats.markers == 8 and rt.stats.markers_unmatched == 16

@@ -123,9 +123,29 @@ def test_a_failed_robot_stops_moving_and_stops_talking():
         obs, _, _, info = env.step(np.full(3, Action.FORWARD))
         np.testing.assert_array_equal(env.twin.poses[dead], before)
         assert not info["alive"][dead] and info["moved"][dead] == False  # noqa: E712
-        # nobody hears the dead robot: with 3 robots the others see one neighbour at most
+        # the dead robot stops talking: the others keep its last state (sent at tick 1, before it
+        # failed at tick 2) while the contract calls it fresh, then it is absent.  Ages are
+        # k * tau_s, and 3 * 0.2 = 0.6000000000000001 > 0.6 s: a state 3 ticks old is stale.
         others = [i for i in range(3) if i != dead]
-        assert np.all(obs[others, -1, SL["neighbour2_distance"]] == CONTRACT_V1.absent_neighbour_distance)
+        assert np.all(obs[others, -1, SL["neighbour2_distance"]] != CONTRACT_V1.absent_neighbour_distance)  # age 0.4 s
+        obs, _, _, _ = env.step(np.full(3, Action.STOP))
+        assert np.all(obs[others, -1, SL["neighbour2_distance"]] == CONTRACT_V1.absent_neighbour_distance)  # stale
+
+
+def test_a_lost_message_leaves_the_last_state_in_use_until_it_is_stale():
+    # every message lost from tick 1 on: tick 0's states stay in use while fresh (ages 0.2 and
+    # 0.4 s; 3 ticks = 0.6000000000000001 s is past the 0.6 s limit), then vanish
+    profile = FaultProfile(name="mute-later", message_loss_prob=0.0)
+    with SwarmEnv(EnvConfig(task="dispersion", n_robots=4, faults=profile, end_on_collision=False)) as env:
+        obs, _ = env.reset(seed=1)
+        first = obs[:, -1, SL["neighbour1_distance"]].copy()
+        assert np.all(first != CONTRACT_V1.absent_neighbour_distance)
+        env.faults.profile = FaultProfile(name="mute", message_loss_prob=1.0)
+        present = []
+        for _ in range(4):
+            obs, _, _, _ = env.step(np.zeros(4, dtype=int))
+            present.append(bool(np.all(obs[:, -1, SL["neighbour1_distance"]] != CONTRACT_V1.absent_neighbour_distance)))
+        assert present == [True, True, False, False]
 
 
 def test_message_loss_makes_neighbours_absent():
