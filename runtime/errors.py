@@ -8,6 +8,10 @@ one-line message.  Each subclass that is about bad input also derives from
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable, Mapping
+from typing import Any
+
 
 class SwarmError(Exception):
     """Base of every error the toolkit raises on purpose."""
@@ -15,6 +19,19 @@ class SwarmError(Exception):
 
 class ConfigError(SwarmError, ValueError):
     """A configuration value, preset, file or command-line argument is invalid."""
+
+
+def check_known_keys(data: Mapping[str, Any] | Iterable[str], valid: Iterable[str], where: str) -> None:
+    """Refuse the first key of ``data`` not in ``valid``, naming the closest valid key and all of them.
+
+    ``where`` names the table for the message (``"learner"``, ``"fault profile"``, ...).
+    """
+    valid = list(valid)
+    for key in data:
+        if key not in valid:
+            close = difflib.get_close_matches(str(key), valid, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ";"
+            raise ConfigError(f"unknown {where} key {key!r}{hint} valid keys: {', '.join(valid)}")
 
 
 class UnknownNameError(ConfigError, KeyError):

@@ -303,7 +303,6 @@ class SwarmEnv:
         return quantise_distances(faulted, self.contract)
 
     def _observe(self) -> np.ndarray:
-        n = self.n_robots
         poses = self.twin.poses
         distances = self.sensor_distances()
         readings = readings_from_distances(distances, self.contract)

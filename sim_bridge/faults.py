@@ -55,7 +55,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract
-from runtime.errors import ConfigError, ContractError, SimulationError, UnknownNameError
+from runtime.errors import ConfigError, ContractError, SimulationError, UnknownNameError, check_known_keys
 
 __all__ = [
     "EpisodeFaults",
@@ -208,15 +208,8 @@ class FaultProfile:
         if not isinstance(data, Mapping):
             raise ConfigError(f"a fault profile must be a table/mapping, got {type(data).__name__}")
         valid = cls.valid_keys()
-        kwargs: dict[str, Any] = {}
-        for key, value in data.items():
-            if key not in valid:
-                close = difflib.get_close_matches(str(key), valid, n=1, cutoff=0.0)
-                hint = f"; did you mean {close[0]!r}?" if close else ""
-                raise ConfigError(
-                    f"unknown fault profile key {key!r}{hint} valid keys: {', '.join(valid)}"
-                )
-            kwargs[key] = value
+        check_known_keys(data, valid, "fault profile")
+        kwargs: dict[str, Any] = dict(data)
         if name is not None:
             kwargs["name"] = name
         return cls(**kwargs)

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from runtime.errors import ConfigError, ContractError, UnknownNameError
+from runtime.errors import ConfigError, ContractError, UnknownNameError, check_known_keys
 from training.exploration import DEFAULT_MIN_TEMPERATURE, boltzmann_action
 from training.modules import LSTMQNetwork, QNetworkConfig
 
@@ -101,10 +101,7 @@ class DQNConfig:
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> "DQNConfig":
         """Build from a TOML table (``network`` may be a sub-table); unknown keys are an error."""
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - valid)
-        if unknown:
-            raise ConfigError(f"unknown learner setting(s) {unknown}; valid: {sorted(valid)}")
+        check_known_keys(data, [f.name for f in fields(cls)], "learner")
         kwargs = dict(data)
         if isinstance(kwargs.get("network"), Mapping):
             kwargs["network"] = QNetworkConfig.from_mapping(kwargs["network"])

@@ -11,14 +11,13 @@ an unknown key is refused with the closest valid one.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
-from runtime.errors import ConfigError, UnknownNameError
+from runtime.errors import ConfigError, UnknownNameError, check_known_keys
 from training.algorithm import DQNConfig
 from training.modules import QNetworkConfig
 
@@ -139,14 +138,6 @@ class TrainConfig:
 
 
 _SECTIONS: dict[str, type] = {"learner": DQNConfig, "replay": ReplayConfig, "runner": RunnerConfig}
-
-
-def check_known_keys(data: Mapping[str, Any], valid: list[str], where: str) -> None:
-    for key in data:
-        if key not in valid:
-            close = difflib.get_close_matches(key, valid, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ConfigError(f"unknown {where} key {key!r}{hint} Valid keys: {', '.join(valid)}")
 
 
 def _dataclass_from(cls: type, data: Mapping[str, Any], where: str) -> Any:

@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from runtime.contract import CONTRACT_V1, Contract
-from runtime.errors import ConfigError
+from runtime.errors import ConfigError, check_known_keys
 
 __all__ = ["QNetworkConfig", "LSTMQNetwork"]
 
@@ -72,10 +72,7 @@ class QNetworkConfig:
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any]) -> "QNetworkConfig":
         """Build from a TOML table; unknown keys are an error that lists the valid ones."""
-        valid = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - valid)
-        if unknown:
-            raise ConfigError(f"unknown Q-network setting(s) {unknown}; valid: {sorted(valid)}")
+        check_known_keys(data, [f.name for f in fields(cls)], "learner.network")
         return cls(**dict(data))
 
 

@@ -46,7 +46,7 @@ from typing import Any
 import can
 
 from runtime.contract import CONTRACT_V1, Contract
-from runtime.errors import ConfigError
+from runtime.errors import ConfigError, check_known_keys
 from runtime.links import can_codec as codec
 from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
 from runtime.messages import MAX_ROBOT_ID, Heartbeat, NeighbourState, Record, SensorFrame, WheelCommand
@@ -124,10 +124,7 @@ class CanLinkOptions:
 
     @classmethod
     def from_kwargs(cls, options: Mapping[str, Any]) -> "CanLinkOptions":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ConfigError(f"unknown CAN link option(s) {', '.join(unknown)}; valid: {', '.join(sorted(known))}")
+        check_known_keys(options, [f.name for f in fields(cls)], "CAN link option")
         return cls(**options)
 
 

@@ -75,7 +75,7 @@ def test_opening_failures_are_one_line_link_errors(address, words) -> None:
         (dict(robot_id=0), "robot_id must be an integer in 1..250"),
         (dict(), "role 'runtime' needs robot_id"),
         (dict(robot_id=1, role="pilot"), "role must be one of runtime, firmware, neighbour, bridge, monitor"),
-        (dict(robot_id=1, speed=5), "unknown CAN link option(s) speed; valid: "),
+        (dict(robot_id=1, speed=5), "unknown CAN link option key 'speed'; valid keys: "),
         (dict(robot_id=1, fd=1), "fd must be True"),
         (dict(robot_id=1, bitrate=-5), "bitrate must be a positive integer"),
     ],
