@@ -6,7 +6,9 @@ Prints, per swarm size and batch size (the thesis' 2000 and the fast presets' 12
   with Boltzmann actions from the online network and the thesis reward, no learning;
 * learner updates/s: replay sample + Double-DQN update + priority update;
 * training steps/s: one env step + one update, as the runner does (updates_per_step = 1),
-  and the implied wall time of the paper and fast curricula for each task.
+  and the implied wall time of the paper and fast curricula for each task (with each
+  preset's updates_per_step; the env cost is dispersion's, the cheapest task to score:
+  the square lattice's exact cover search adds ~2-11 ms per step at 6-9 robots).
 
 Single process, torch threads 1 (the runner's default).  Usage::
 
@@ -64,8 +66,10 @@ def measure(n_robots: int, batch: int, seconds: float, learn: bool, update_only:
         return steps / (time.perf_counter() - start)
 
 
-def curriculum_steps(preset: str, task: str) -> int:
-    return sum(s.episodes * s.steps_per_episode for s in load_preset(preset, task).stages)
+def curriculum_steps(preset: str, task: str) -> tuple[int, int]:
+    """(environment steps with every episode at its step limit, learner updates per step)."""
+    config = load_preset(preset, task)
+    return sum(s.episodes * s.steps_per_episode for s in config.stages), config.runner.updates_per_step
 
 
 def main() -> None:
@@ -77,19 +81,21 @@ def main() -> None:
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
     print(f"one core, torch threads 1, {args.seconds:.0f} s per figure")
     print(f"{'robots':>6} {'batch':>6} | {'env steps/s':>11} {'updates/s':>9} {'train steps/s':>13}")
-    rates = {}
+    env_rate: dict[int, float] = {}
+    update_rate: dict[tuple[int, int], float] = {}
     for n in (3, 7):
-        env_only = measure(n, 128, args.seconds, learn=False)
+        env_rate[n] = measure(n, 128, args.seconds, learn=False)
         for batch in (128, 2000):
-            upd = measure(n, batch, args.seconds, learn=False, update_only=True)
+            update_rate[(n, batch)] = measure(n, batch, args.seconds, learn=False, update_only=True)
             train = measure(n, batch, args.seconds, learn=True)
-            rates[(n, batch)] = train
-            print(f"{n:>6} {batch:>6} | {env_only:>11.0f} {upd:>9.1f} {train:>13.1f}")
-    print("\nupper bound on curriculum wall time at 7 robots (every episode to its step limit):")
+            print(f"{n:>6} {batch:>6} | {env_rate[n]:>11.0f} {update_rate[(n, batch)]:>9.1f} {train:>13.1f}")
+    print("\nupper bound on curriculum wall time at 7 robots (every episode to its step limit;")
+    print("per step: one env step + the preset's updates_per_step learner updates):")
     for task in ("dispersion", "square_lattice", "aggregation", "chain"):
         for preset, batch in (("paper", 2000), ("fast", 128)):
-            steps = curriculum_steps(preset, task)
-            print(f"  {task:<15} {preset:<6} {steps:>6} steps  ~{steps / rates[(7, batch)] / 60:6.1f} min")
+            steps, updates = curriculum_steps(preset, task)
+            seconds = steps * (1.0 / env_rate[7] + updates / update_rate[(7, batch)])
+            print(f"  {task:<15} {preset:<6} {steps:>6} steps x {updates} update(s)  ~{seconds / 60:6.1f} min")
 
 
 if __name__ == "__main__":
