@@ -244,6 +244,8 @@ class Trainer:
         batch_size = cfg.learner.batch_size
         warmup = max(batch_size, runner.min_replay_before_learning)
         rewards_sum, dts, losses, collisions = 0.0, [], [], 0
+        # D_i(t) of the reward's own task (preset reward_task_params), carried from step to step
+        reward_d = None if self.reward_task is None else self.reward_task.discrepancy(info["poses"][:, :2])
         end_reason, steps = "step_limit", 0
         for t in range(stage.steps_per_episode):
             q = self.algo.q_values(obs)  # [n, 5]
@@ -258,9 +260,9 @@ class Trainer:
                 d_now, d_prev, d_only_moved = info["discrepancy"], info["discrepancy_prev"], info["discrepancy_only_moved"]
             else:  # same formula, discrepancy with the preset's reward_task_params
                 positions = info["poses"][:, :2]
-                d_now = self.reward_task.discrepancy(positions)
-                d_prev = self.reward_task.discrepancy(prev_positions)
+                d_prev, d_now = reward_d, self.reward_task.discrepancy(positions)
                 d_only_moved = self.reward_task.discrepancy_only_moved(prev_positions, positions)
+                reward_d = d_now
             reward = thesis_reward(d_now, d_prev, d_only_moved, info["moved"], info["collided"], self.reward_config)  # [n]
             live = np.flatnonzero(alive)
             self.replay.add_batch(obs[live], actions[live], reward[live], next_obs[live], np.full(live.size, terminated))
