@@ -178,6 +178,8 @@ class Trainer:
                 bar = self._progress_bar(stage_idx)
                 for episode in range(self.next_episode, stage.episodes):
                     if max_episodes is not None and done_here >= max_episodes:
+                        if self.next_episode % self.config.runner.checkpoint_every_episodes:
+                            self.save_checkpoint()  # not on a checkpoint boundary: keep what ran
                         return None
                     row = self._run_episode(stage_idx, episode, started)
                     self.metrics.append(row)

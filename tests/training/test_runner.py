@@ -242,3 +242,12 @@ def test_unknown_reward_task_params_are_named(tmp_path):
         Trainer(cfg, tmp_path / "x")
     with pytest.raises(ConfigError, match="reward_task_params.sensing_range_m must be a number"):
         dataclasses.replace(tiny_config("aggregation"), reward_task_params={"sensing_range_m": "far"})
+
+
+def test_max_episodes_between_checkpoints_still_checkpoints_what_ran(tmp_path):
+    cfg = tiny_config("dispersion", episodes=4, checkpoint_every=5)
+    out = tmp_path / "run"
+    assert Trainer(cfg, out).run(max_episodes=3) is None
+    assert len(list(csv.DictReader((out / "metrics.csv").open()))) == 3
+    resumed = Trainer(cfg, out, resume=True)
+    assert (resumed.next_stage, resumed.next_episode) == (0, 3)
