@@ -34,6 +34,9 @@ Departures from the thesis, all deliberate:
 * The first learner step waits until the memory holds one batch (thesis: unspecified).
 * ``updates_per_step`` and a smaller batch / Adam are runner settings used by the
   ``fast`` presets; the ``paper`` presets keep 1 update per step, B = 2000, SGD.
+* ``reward_task_params`` (preset table) recomputes the reward's discrepancy with other
+  task parameters (the aggregation ``fast`` preset reads the packing density's x as
+  100 m); metrics, episode ends and evaluation keep the task's own discrepancy.
 """
 
 from __future__ import annotations
