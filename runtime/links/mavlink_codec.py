@@ -93,6 +93,7 @@ log = logging.getLogger(__name__)
 # ---- wire constants (MAVLink 2 serialisation) ----------------------------------------------
 MAGIC_V2 = 0xFD
 MAGIC_V1 = 0xFE
+MAX_FRAME_BYTES = 280  # MAVLink 2: 10 header + 255 payload + 2 CRC + 13 signature bytes
 HEADER_LEN_V2 = 10
 HEADER_LEN_V1 = 6
 CRC_LEN = 2
@@ -649,7 +650,7 @@ class MavlinkCodec:
             return out
         self._buf += data
         used = self._split(self._buf, out, final=False)
-        del self._buf[:used]  # what is left is the start of one frame (at most 279 bytes)
+        del self._buf[:used]  # what is left (<= MAX_FRAME_BYTES): a frame start, or junk a next read may continue
         return out
 
     def decode(self, frame: bytes | bytearray) -> Record | None:
@@ -704,6 +705,10 @@ class MavlinkCodec:
                 out.append(MalformedFrame(f"{n - start} bytes that are no complete MAVLink frame (cut or corrupt)"))
             return n
         if junk_from >= 0:
+            if n - junk_from <= MAX_FRAME_BYTES:
+                # hold a short run of junk (it is counted when a frame or more junk follows):
+                # one run is one MalformedFrame however the reads split it
+                return junk_from
             out.append(MalformedFrame(f"{pos - junk_from} bytes that are no valid MAVLink frame"))
         return pos
 

@@ -417,6 +417,28 @@ class _PtySerial:
         os.close(self.fd)
 
 
+@pytest.mark.parametrize("chunk", [1, 5, 37, 10_000])
+def test_a_stream_counts_one_run_of_line_noise_once_however_the_reads_split_it(chunk: int) -> None:
+    # the noise ends in a false start byte (0xFD) whose "length" is the real frame's own 0xFD
+    firmware = MavlinkCodec("firmware", ROBOT, framing="stream")
+    runtime = MavlinkCodec("runtime", ROBOT, framing="stream")
+    data = b"\x00noise\xfd" + firmware.encode(SENSOR) + firmware.encode(Heartbeat(ROBOT, 2, Role.FIRMWARE))
+    out = [item for k in range(0, len(data), chunk) for item in runtime.feed(data[k : k + chunk])]
+    malformed = [o for o in out if isinstance(o, MalformedFrame)]
+    records = [o for o in out if isinstance(o, (SensorFrame, Heartbeat))]
+    assert len(malformed) == 1 and "7 bytes" in str(malformed[0])
+    assert records == [firmware.quantise(SENSOR), Heartbeat(ROBOT, 2, Role.FIRMWARE)]
+
+
+def test_a_stream_of_pure_noise_keeps_a_bounded_buffer() -> None:
+    runtime = MavlinkCodec("runtime", ROBOT, framing="stream")
+    rng = np.random.default_rng(3)
+    noise = bytes(rng.integers(0, 256, 200_000, dtype=np.uint8))
+    out = [item for k in range(0, len(noise), 64) for item in runtime.feed(noise[k : k + 64])]
+    assert out and all(isinstance(o, MalformedFrame) for o in out)
+    assert len(runtime._buf) <= 2 * 280 + 64
+
+
 def test_serial_links_reassemble_frames_split_across_reads_and_skip_line_noise(monkeypatch: pytest.MonkeyPatch) -> None:
     pty = pytest.importorskip("pty", reason="needs POSIX pseudo-terminals")
     tty = pytest.importorskip("tty")
