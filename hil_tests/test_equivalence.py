@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from runtime.guard import GuardConfig
 from training.evaluate import EvalConfig, run_test
 
 pytestmark = pytest.mark.twin
@@ -35,7 +36,7 @@ def test_lockstep_sil_actions_and_trajectory_equal_the_in_process_run(link, vari
     config = SilConfig(task="dispersion", n_robots=n, link=link, steps=steps, seed=seed, lockstep=True,
                        model=varied_model, port_base=_port_base(link, n, used))
     report = run_sil(config, json_path=tmp_path / "sil.json")
-    ref = run_test(OnnxPolicy(varied_model), EvalConfig(task="dispersion", seed=seed, max_steps=steps), n, 0, record=True)
+    ref = run_test(OnnxPolicy(varied_model), EvalConfig(guard=GuardConfig(), task="dispersion", seed=seed, max_steps=steps), n, 0, record=True)
     s = report.summary
     assert report.ok, report.crashed
     assert s["steps"] == len(ref.actions) > 0

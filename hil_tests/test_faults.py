@@ -12,6 +12,7 @@ from runtime.contract import CONTRACT_V1
 from hil_tests.conftest import read_jsonl
 from runtime.policy import OnnxPolicy
 from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from runtime.guard import GuardConfig
 from training.evaluate import EvalConfig, run_test
 
 pytestmark = [pytest.mark.twin, pytest.mark.slow]
@@ -49,7 +50,7 @@ def test_thirty_percent_neighbour_message_loss_is_applied_and_every_robot_keeps_
     assert all(a == 5 for a in s["answered"])
     # a lost state leaves the previous one in use, in the runtime as in the training
     # environment, so lockstep SIL under loss equals the in-process run tick for tick
-    ref = run_test(OnnxPolicy(varied_model), EvalConfig(task="dispersion", seed=3, faults=str(profile), max_steps=30), 5, 0,
+    ref = run_test(OnnxPolicy(varied_model), EvalConfig(guard=GuardConfig(), task="dispersion", seed=3, faults=str(profile), max_steps=30), 5, 0,
                    record=True)
     assert len(ref.actions) >= 10
     assert s["actions"][: len(ref.actions)] == ref.actions
@@ -62,7 +63,7 @@ def test_200_ms_latency_delivers_states_one_tick_old_and_matches_the_in_process_
     logs = tmp_path / "logs"
     config = _config(used, varied_model, faults=str(profile), work_dir=logs, keep_logs=True, stop_when_settled=True)
     report = run_sil(config)
-    ref = run_test(OnnxPolicy(varied_model), EvalConfig(task="dispersion", seed=3, faults=str(profile), max_steps=30), 4, 0, record=True)
+    ref = run_test(OnnxPolicy(varied_model), EvalConfig(guard=GuardConfig(), task="dispersion", seed=3, faults=str(profile), max_steps=30), 4, 0, record=True)
     s = report.summary
     assert s["radio"]["ages_ticks"] == {"1": s["radio"]["relayed"]}
     ages = {n["age_s"] for line in read_jsonl(logs / "robot1.jsonl") if line.get("event") == "tick"

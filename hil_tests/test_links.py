@@ -21,8 +21,10 @@ TAU = CONTRACT_V1.tau_s
 
 
 def _runtime_argv(robot_id: int, address: str, model: Path, log: Path, key: Path | None, *extra: str) -> list[str]:
+    # a lone robot with a driving model: the guard would stop it (no neighbour), and these
+    # tests watch the links and the firmware watchdog of a robot that drives
     argv = [sys.executable, "-m", "runtime.cli", "--robot-id", str(robot_id), "--model", str(model),
-            "--firmware-link", address, "--log", str(log), "-q", *extra]
+            "--firmware-link", address, "--log", str(log), "-q", "--guard", "off", *extra]
     if key is not None:
         argv += ["--signing-key", str(key)]
     return argv

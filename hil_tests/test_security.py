@@ -61,6 +61,7 @@ def test_a_signed_swarm_runs_every_tick_and_still_equals_the_in_process_run(vari
 
     from runtime.policy import OnnxPolicy
     from sim_bridge.sil import SilConfig, free_port_base, run_sil
+    from runtime.guard import GuardConfig
     from training.evaluate import EvalConfig, run_test
 
     key = tmp_path / "swarm.key"
@@ -69,7 +70,7 @@ def test_a_signed_swarm_runs_every_tick_and_still_equals_the_in_process_run(vari
     used.ports += [base + k for k in range(1, 4)]
     report = run_sil(SilConfig(task="aggregation", n_robots=3, steps=15, seed=1, lockstep=True, model=varied_model,
                                port_base=base, signing_key_file=key))
-    ref = run_test(OnnxPolicy(varied_model), EvalConfig(task="aggregation", seed=1, max_steps=15), 3, 0, record=True)
+    ref = run_test(OnnxPolicy(varied_model), EvalConfig(guard=GuardConfig(), task="aggregation", seed=1, max_steps=15), 3, 0, record=True)
     assert report.ok
     assert report.summary["signing"] is True
     assert report.summary["actions"] == ref.actions

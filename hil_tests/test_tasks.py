@@ -13,6 +13,7 @@ import pytest
 
 from runtime.policy import OnnxPolicy, shipped_tasks
 from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from runtime.guard import GuardConfig
 from training.evaluate import EvalConfig, run_test
 
 pytestmark = [pytest.mark.twin, pytest.mark.slow]
@@ -34,7 +35,7 @@ def test_shipped_policy_completes_the_task_in_sil_close_to_its_in_process_result
     used.ports += [base + k for k in range(1, n + 1)]
     report = run_sil(SilConfig(task=task, n_robots=n, steps=steps, seed=0, lockstep=True, port_base=base),
                      figure_path=tmp_path / f"{task}.png")
-    ref = run_test(OnnxPolicy(shipped_model_path(task)), EvalConfig(task=task, seed=0, max_steps=steps), n, 0)
+    ref = run_test(OnnxPolicy(shipped_model_path(task)), EvalConfig(guard=GuardConfig(), task=task, seed=0, max_steps=steps), n, 0)
     s = report.summary
     assert report.ok, report.crashed
     assert s["end_reason"] in ("settled", "step_limit")

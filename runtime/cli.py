@@ -16,7 +16,9 @@ from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
 from runtime.errors import ConfigError, SwarmError
+from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
+from runtime.rules import rule_names
 
 __all__ = ["main", "default_firmware_address", "DEFAULT_PORT_BASE", "SIL_CAN_GROUP"]
 
@@ -81,7 +83,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--robot-id", type=int, required=True, metavar="N", help=f"this robot's id, 1..{MAX_ROBOT_ID}")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--task", default=None, help="use the policy shipped for this task (default: dispersion)")
-    which.add_argument("--model", type=Path, default=None, metavar="FILE.onnx", help="an ONNX policy written by swarm-export")
+    which.add_argument("--model", default=None, metavar="FILE.onnx|rule:TASK",
+                       help="an ONNX policy written by swarm-export, or a rule policy: " + ", ".join(rule_names()))
     p.add_argument("--firmware-link", metavar="ADDR", help="link to this robot's firmware (or the SIL bridge); see below")
     p.add_argument("--neighbour-link", metavar="ADDR", help="link to the other robots (default: through the firmware link)")
     p.add_argument("--link", choices=sorted(DEFAULT_PORT_BASE), default=None,
@@ -95,6 +98,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="lockstep: act without the marker S seconds after the SensorFrame (default 1.0)")
     p.add_argument("--log", type=Path, metavar="FILE", help="append a JSON line per tick (inputs, action, latency, link stats)")
     p.add_argument("--max-ticks", type=int, metavar="K", help="stop (sending stop) after K policy steps")
+    p.add_argument("--guard", default="on", metavar="on|off",
+                   help="safety guard: stop when no neighbour is heard within 2 m for 3 ticks or an obstacle "
+                        "is closer than 2 cm ahead (default on; see docs/protocol.md)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     return p
@@ -171,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         firmware_address, neighbour_address = _resolve_links(args)
         config = RuntimeConfig(robot_id=args.robot_id, lockstep=args.lockstep,
-                               lockstep_timeout_s=args.lockstep_timeout, max_ticks=args.max_ticks)
+                               lockstep_timeout_s=args.lockstep_timeout, max_ticks=args.max_ticks,
+                               guard=parse_guard(args.guard))
         # the model first: a refused model must not leave a port bound, even briefly
         policy = load_policy_for(args.task or ("dispersion" if args.model is None else None), args.model, config.contract)
         links.append(_open(firmware_address, args.robot_id, "runtime", args.signing_key))
@@ -191,9 +198,10 @@ def main(argv: list[str] | None = None) -> int:
 
     runtime = RobotRuntime(config, policy, links[0], links[1] if len(links) > 1 else None, tick_log=log_file)
     runtime.log.info(
-        "robot %d: policy %s (task %s, contract %s), firmware link %s, neighbours via %s, %s",
+        "robot %d: policy %s (task %s, contract %s), firmware link %s, neighbours via %s, %s, guard %s",
         args.robot_id, policy.path, policy.task or "?", policy.contract_fingerprint, firmware_address,
         neighbour_address or "the firmware link", "lockstep" if args.lockstep else f"real time, tau {config.tau_s} s",
+        args.guard,
     )
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():

@@ -36,6 +36,13 @@ neighbour encoding.  Bad frames are counted by the links; records that make no s
 sends can raise out of the loop.  A Heartbeat (role RUNTIME) goes out at 1 Hz on every link,
 the first one at start, so a ``udpin`` peer learns where to reply.
 
+Safety guard (on by default, ``RuntimeConfig.guard``; ``swarm-runtime --guard off``).  Between
+the policy and the WheelCommand, :class:`runtime.guard.SafetyGuard` turns the action into stop
+when no fresh neighbour has been within 2 m for 3 ticks, or when it would drive toward an
+obstacle read closer than 2 cm; the same code runs in ``swarm-eval --guard on``.  Each override
+is counted (``guard_isolated``, ``guard_obstacle``) and the tick log shows ``policy_action``
+beside ``action``.  The window's "previous action" is the action sent.
+
 Ages.  The age of a neighbour state is (my clock) - (its ``time_s``).  In lockstep, my clock
 is the ``time_s`` of my SensorFrame(t) and the age is rounded to whole ticks
 (``k * tau_s``), the twin's own arithmetic, so lockstep SIL builds bit-identical windows.
@@ -70,6 +77,7 @@ import numpy as np
 
 from runtime.contract import CONTRACT_V1, Action, Contract, ObservationWindow, build_step_features, readings_from_distances
 from runtime.errors import ConfigError, SwarmError
+from runtime.guard import REASON_NAMES, REASON_NONE, GuardConfig, SafetyGuard
 from runtime.links.base import Link, LinkClosedError, LinkError
 from runtime.messages import (
     MAX_ROBOT_ID,
@@ -114,7 +122,8 @@ class RuntimeConfig:
     ``lockstep_timeout_s``: in lockstep, act without the round marker this long after the
     SensorFrame (must exceed the bridge's own collection timeout, or robots act before
     their neighbours' states arrive).  ``max_ticks``: stop (sending stop) after this many
-    policy steps; None = run until asked to stop.
+    policy steps; None = run until asked to stop.  ``guard``: the safety guard between the
+    policy and the wheels (:mod:`runtime.guard`; on by default, None = off).
     """
 
     robot_id: int
@@ -123,6 +132,7 @@ class RuntimeConfig:
     heartbeat_period_s: float = 1.0
     max_ticks: int | None = None
     contract: Contract = CONTRACT_V1
+    guard: GuardConfig | None = field(default_factory=GuardConfig)
 
     def __post_init__(self) -> None:
         rid = self.robot_id
@@ -166,6 +176,8 @@ class RuntimeStats:
     lockstep_abandoned: int = 0  # a new SensorFrame came before the marker of the previous one
     send_errors: int = 0
     receive_errors: int = 0
+    guard_isolated: int = 0  # policy actions the safety guard turned into stop: no fresh neighbour
+    guard_obstacle: int = 0  # ... a translation toward an obstacle closer than its distance
     latency_ms_max: float = 0.0
     latency_ms_sum: float = 0.0
 
@@ -220,6 +232,7 @@ class RobotRuntime:
         self.log = logging.getLogger(f"runtime.robot{config.robot_id}")
         self._tau = config.tau_s
         self._window = ObservationWindow(1, self.contract)
+        self._guard = SafetyGuard(1, config.guard, self.contract) if config.guard is not None else None
         self._prev_action = Action.STOP
         self._latest: _Received | None = None
         self._unused = False  # real time: the latest frame has not been acted on
@@ -550,8 +563,10 @@ class RobotRuntime:
                 self._next_stop_s = now + self._tau
 
     def _reset_episode(self, *, forget_neighbours: bool) -> None:
-        """Start the window afresh (contract padding, previous action stop)."""
+        """Start the window afresh (contract padding, previous action stop) and the guard's counter."""
         self._window.reset()
+        if self._guard is not None:
+            self._guard.reset()
         self._prev_action = Action.STOP
         self._last_command = None
         self._pending = None
@@ -598,9 +613,15 @@ class RobotRuntime:
             np.array([self._prev_action], dtype=np.int64), c,
         )
         window = self._window.push(step)
-        action = int(self.policy.act(window[0]))
-        if not 0 <= action < c.n_actions:
-            raise ConfigError(f"policy returned action {action}; the contract has {c.n_actions} actions")
+        policy_action = int(self.policy.act(window[0]))
+        if not 0 <= policy_action < c.n_actions:
+            raise ConfigError(f"policy returned action {policy_action}; the contract has {c.n_actions} actions")
+        action, reason = policy_action, REASON_NONE
+        if self._guard is not None:
+            guarded, reasons = self._guard.filter(step, np.array([policy_action], dtype=np.int64))
+            action, reason = int(guarded[0]), int(reasons[0])
+            if reason != REASON_NONE:
+                self._count_guard(reason, policy_action)
         v, w = c.action_table[action]
         cmd = WheelCommand(self.config.robot_id, frame.seq, v, w, action)
         self._send(self.firmware_link, cmd)
@@ -628,6 +649,8 @@ class RobotRuntime:
                     "neighbours_used": inputs.used,
                     "previous_action": int(np.argmax(step[0, -c.n_actions:])),
                     "action": action,
+                    "policy_action": policy_action,
+                    "guard": REASON_NAMES[reason],
                     "linear_mps": v,
                     "angular_radps": w,
                     "latency_ms": round(latency_ms, 4),
@@ -639,6 +662,16 @@ class RobotRuntime:
             self.log.info("reached max_ticks=%d", self.config.max_ticks)
             self._stopping = True
         return cmd
+
+    def _count_guard(self, reason: int, policy_action: int) -> None:
+        name = REASON_NAMES[reason]
+        total = self.stats.guard_isolated + self.stats.guard_obstacle
+        if name == "isolated":
+            self.stats.guard_isolated += 1
+        else:
+            self.stats.guard_obstacle += 1
+        if total == 0 or (total + 1) % 100 == 0:
+            self.log.warning("safety guard: %s, action %d replaced by stop (%d guard stops so far)", name, policy_action, total + 1)
 
     def _forget_old(self, frame_rx: _Received, now: float) -> None:
         my_clock = frame_rx.record.time_s + (now - frame_rx.rx_s)

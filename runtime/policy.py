@@ -173,8 +173,12 @@ class OnnxPolicy:
             return {}
 
 
-def load_policy_for(task: str | None, model: str | Path | None, contract: Contract = CONTRACT_V1) -> OnnxPolicy:
-    """``--model`` if given, else the shipped policy of ``--task``."""
+def load_policy_for(task: str | None, model: str | Path | None, contract: Contract = CONTRACT_V1) -> Any:
+    """``--model`` if given (an ONNX file or a ``rule:`` name), else the shipped policy of ``--task``."""
+    from runtime.rules import is_rule_spec, load_rule
+
+    if is_rule_spec(model):
+        return load_rule(str(model), contract)
     if model is not None:
         return OnnxPolicy(model, contract)
     if task is None:

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from runtime.errors import ConfigError, SwarmError
+from runtime.guard import GUARD_CHOICES
 
 __all__ = ["sim_main", "sil_main"]
 
@@ -188,7 +189,10 @@ def _sil_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
     p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
     p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
-    p.add_argument("--model", type=Path, default=None, metavar="FILE.onnx", help="ONNX policy (default: the shipped one for --task)")
+    p.add_argument("--model", default=None, metavar="FILE.onnx|rule:TASK",
+                   help="ONNX policy or a rule policy such as rule:dispersion (default: the shipped one for --task)")
+    p.add_argument("--guard", default="on", choices=GUARD_CHOICES,
+                   help="the runtimes' safety guard (default on, as on robots)")
     p.add_argument("--lockstep", action="store_true", help="deterministic: the twin steps when every robot answered "
                                                           "(default: real time, tau = 0.2 s)")
     p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="MAVLink 2 signing key for every link")
@@ -226,6 +230,7 @@ def sil_main(argv: list[str] | None = None) -> int:
             signing_key_file=args.signing_key_file, kill=tuple(args.kill), restart=tuple(args.restart),
             cut_links=tuple(args.cut_link), stop_when_settled=not args.no_settle_stop, timeout_s=args.timeout_s,
             work_dir=args.logs, keep_logs=args.logs is not None, neighbour_link=args.neighbour_link,
+            guard=args.guard == "on",
         )
     except SwarmError as exc:
         return _fail(prog, str(exc))

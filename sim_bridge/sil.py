@@ -109,7 +109,7 @@ class SilConfig:
     steps: int = 200
     seed: int = 0
     lockstep: bool = False
-    model: Path | None = None
+    model: Path | str | None = None  # an ONNX file, a rule: name, or None (the shipped policy)
     port_base: int | None = None
     signing_key_file: Path | None = None
     kill: tuple[tuple[int, int], ...] = ()
@@ -123,6 +123,7 @@ class SilConfig:
     keep_logs: bool = False
     neighbour_link: str | None = None
     runtime_log: bool = True
+    guard: bool = True  # the runtimes' safety guard (swarm-runtime --guard)
 
     def bridge_config(self, signing_key: bytes | None = None) -> BridgeConfig:
         return BridgeConfig(
@@ -148,7 +149,7 @@ class _Checked:
     config: SilConfig
     bridge: BridgeConfig
     plan: LinkPlan
-    model: Path
+    model: Path | str  # an ONNX file or a rule: name
     signing_key: bytes | None
 
 
@@ -156,6 +157,7 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
     """Every check that can fail before a process starts (see the module docstring)."""
     from runtime.links.mavlink_codec import load_signing_key
     from runtime.policy import OnnxPolicy, shipped_model_path
+    from runtime.rules import is_rule_spec, load_rule
 
     if isinstance(config.steps, bool) or not isinstance(config.steps, int) or config.steps < 1:
         raise ConfigError(f"--steps must be an integer >= 1; got {config.steps!r}")
@@ -170,8 +172,12 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
         for robot_id, tick in pairs:
             if not (1 <= robot_id <= n and tick >= 0):
                 raise ConfigError(f"{name} takes ROBOT@TICK with robot 1..{n} and tick >= 0; got {robot_id}@{tick}")
-    model = Path(config.model) if config.model is not None else shipped_model_path(config.task)
-    policy = OnnxPolicy(model, contract)  # refuses a model built for another contract
+    if is_rule_spec(config.model):
+        model: Path | str = str(config.model)
+        policy = load_rule(model, contract)  # refuses an unknown rule or a bad parameter
+    else:
+        model = Path(config.model) if config.model is not None else shipped_model_path(config.task)
+        policy = OnnxPolicy(model, contract)  # refuses a model built for another contract
     if policy.task and policy.task != config.task:
         log.warning("model %s was exported for task %r; running it on %r", model, policy.task, config.task)
     _probe_links(plan, n)
@@ -657,6 +663,7 @@ class SilRun:
             argv += ["--signing-key", str(cfg.signing_key_file)]
         if cfg.neighbour_link is not None:
             argv += ["--neighbour-link", cfg.neighbour_link]
+        argv += ["--guard", "on" if cfg.guard else "off"]
         if not cfg.runtime_log:
             del argv[argv.index("--log"): argv.index("--log") + 2]
         self._runtimes[robot_id] = self._spawn(

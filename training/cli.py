@@ -5,20 +5,17 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 from pathlib import Path
 
+from runtime.cli_args import OneLineParser, UsageError, fail
 from runtime.errors import SwarmError
 
 log = logging.getLogger("swarm")
 
 
-def _fail(message: str) -> int:
-    print(f"error: {message}", file=sys.stderr)
-    return 2
-
-
 def train_main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="swarm-train",
         description="Train a swarm policy with the thesis' multi-stage Double DQN in the PyBullet twin.",
     )
@@ -31,26 +28,29 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--force", action="store_true", help="overwrite a finished or different run in --out")
     parser.add_argument("--max-episodes", type=int, default=None, help="stop after this many episodes (checkpointed)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        return fail("swarm-train", str(exc))
     logging.basicConfig(level=logging.INFO if not args.quiet else logging.WARNING, format="%(message)s")
     try:
         from training.config import load_config_file, load_preset
         from training.runner import Trainer
 
         if args.config is not None and args.preset is not None:
-            return _fail("give either --preset or --config, not both")
+            return fail("swarm-train", "give either --preset or --config, not both")
         if args.config is not None:
             config = load_config_file(args.config, seed=args.seed)
             if args.task is not None and args.task != config.task:
-                return _fail(f"--task {args.task} differs from the config file's task {config.task!r}")
+                return fail("swarm-train", f"--task {args.task} differs from the config file's task {config.task!r}")
         else:
             if args.task is None:
-                return _fail("--task is required with a preset")
+                return fail("swarm-train", "--task is required with a preset")
             config = load_preset(args.preset or "fast", args.task, seed=args.seed)
         trainer = Trainer(config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
         model = trainer.run(max_episodes=args.max_episodes)
     except SwarmError as exc:
-        return _fail(str(exc))
+        return fail("swarm-train", str(exc))
     except KeyboardInterrupt:
         print("interrupted: continue with --resume", file=sys.stderr)
         return 130
@@ -62,67 +62,108 @@ def train_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+EVAL_EPILOG = """\
+examples:
+  swarm-eval --model models/dispersion.pt                          # thesis protocol, seed 0, vs the rule and the paper
+  swarm-eval --model runtime/models/chain.onnx --seeds 1-5 --faults none,mild,harsh --robots 3-9,20,50 --jobs 2
+  swarm-eval --model rule:aggregation --seeds 1-5                  # a rule baseline on its own
+  swarm-eval --model models/chain.pt --guard both --json chain.json --figure chain.png
+
+columns: mean/median/worst final D_T/n over every seed's tests; sd of the per-seed means; settled =
+no robot moved more than 1 cm over 10 ticks; coll = contact onsets (all seeds); worse = tests that
+ended above their start; run = runaway robots (ended > 2 m from every other robot).
+"""
+
+
 def eval_main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="swarm-eval",
-        description="Evaluate a policy on the thesis protocol (random starts, greedy actions, until settled).",
+    prog = "swarm-eval"
+    parser = OneLineParser(
+        prog=prog,
+        description="Evaluate a policy on the thesis protocol (random starts, greedy actions, until settled) "
+                    "over seeds, fault profiles and sizes, beside the rule baseline and the paper.",
+        epilog=EVAL_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--model", type=Path, required=True, help="model.pt from swarm-train (or model.onnx from swarm-export)")
+    parser.add_argument("--model", required=True,
+                        help="model.pt (swarm-train), model.onnx (swarm-export) or a rule: rule:dispersion, rule:chain, ...")
     parser.add_argument("--task", default=None, help="task to evaluate (default: the model's own)")
-    parser.add_argument("--json", type=Path, default=None, help="write the rows and per-test results here")
-    parser.add_argument("--robots", default=None, help="sizes, e.g. 3-9 or 4,6,8,9 (default: the paper's)")
-    parser.add_argument("--tests", type=int, default=None, help="tests per size (default: the paper's)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--faults", default="none", help="fault profile: none, mild, harsh or a TOML file")
-    parser.add_argument("--max-steps", type=int, default=1000)
-    parser.add_argument("--figures", type=Path, default=None, help="folder for top-view figures (5 snapshots per test)")
-    args = parser.parse_args(argv)
+    parser.add_argument("--json", type=Path, default=None, help="write every cell and every test here")
+    parser.add_argument("--figure", type=Path, default=None, help="write the comparison figure (PNG) here")
+    parser.add_argument("--robots", default=None, help="sizes, e.g. 3-9, 4,6,8,9 or 3-9,20,50 (default: the paper's)")
+    parser.add_argument("--tests", type=int, default=None, help="tests per size and seed (default: the paper's; 5 elsewhere)")
+    parser.add_argument("--seeds", default=None, help="run seeds, e.g. 1-5 or 0,3,7 (default 0)")
+    parser.add_argument("--seed", type=int, default=None, help="one run seed (same as --seeds S)")
+    parser.add_argument("--faults", default="none", help="fault profiles, comma-separated: none, mild, harsh or TOML files")
+    parser.add_argument("--guard", default="off", choices=("off", "on", "both"),
+                        help="the runtime's safety guard between policy and wheels (default off: the policy alone)")
+    parser.add_argument("--baseline", default="rule", help="rule (the task's rule policy, default), none, or a rule: name")
+    parser.add_argument("--max-steps", type=int, default=None, help="step limit per test (default max(1000, 60 n))")
+    parser.add_argument("--jobs", type=int, default=1, help="processes to spread the tests over (default 1)")
+    parser.add_argument("--figures", type=Path, default=None, help="folder for top-view figures of the first seed's tests")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        return fail(prog, str(exc))
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
+        from runtime.cli_args import parse_int_list
         from runtime.files import check_output_path
-        from training.evaluate import EvalConfig, evaluate, format_table, parse_robot_range, write_json
+        from runtime.rules import is_rule_spec, load_rule, rule_names
+        from training.evaluate import (
+            EvalConfig, GridConfig, evaluate, evaluate_grid, format_grid_table, grid_figure, load_policy,
+            parse_robot_range, summarise_cells, write_grid_json,
+        )
 
-        policy, model_info = _load_policy(args.model, args.task)
+        if args.seed is not None and args.seeds is not None:
+            return fail(prog, "give --seeds or --seed, not both")
+        seeds = parse_int_list(args.seeds, "--seeds") if args.seeds is not None else (args.seed if args.seed is not None else 0,)
+        for flag, value in (("--jobs", args.jobs), ("--tests", args.tests), ("--max-steps", args.max_steps)):
+            if value is not None and value < 1:
+                return fail(prog, f"{flag} must be >= 1; got {value}")
+        faults = tuple(f.strip() for f in args.faults.split(",") if f.strip())
+        if not faults:
+            return fail(prog, "--faults names no profile; give e.g. none or none,mild,harsh")
+        policy, model_info = load_policy(args.model, args.task)
         task = args.task or model_info["task"]
-        if args.json is not None:
-            check_output_path(args.json)
+        specs = {"policy": str(args.model)}
+        models = {"policy": model_info}
+        if args.baseline != "none":
+            baseline = f"rule:{task}" if args.baseline == "rule" else args.baseline
+            if not is_rule_spec(baseline):
+                return fail(prog, f"--baseline must be rule, none or one of {', '.join(rule_names())}; got {args.baseline!r}")
+            rule = load_rule(baseline)
+            if baseline != str(args.model):
+                specs["rule"] = baseline
+                models["rule"] = {"path": rule.path, "task": rule.task, "format": "rule"}
+        for path in (args.json, args.figure):
+            if path is not None:
+                check_output_path(path)
+        grid = GridConfig(
+            task=task, seeds=seeds, faults=faults,
+            robots=parse_robot_range(args.robots) if args.robots else None,
+            tests=args.tests, max_steps=args.max_steps,
+            guards={"off": (False,), "on": (True,), "both": (False, True)}[args.guard],
+        )
+        started = time.monotonic()
+        results = evaluate_grid(specs, grid, jobs=args.jobs, progress=not args.quiet)
+        wall_s = time.monotonic() - started
+        cells = summarise_cells(task, results)
         if args.figures is not None:
             args.figures.mkdir(parents=True, exist_ok=True)
-        config = EvalConfig(
-            task=task,
-            robots=parse_robot_range(args.robots) if args.robots else None,
-            tests=args.tests,
-            seed=args.seed,
-            faults=args.faults,
-            max_steps=args.max_steps,
-        )
-        rows, results = evaluate(policy, config, figures_dir=args.figures)
+            evaluate(policy, EvalConfig(task=task, robots=grid.robots, tests=args.tests, seed=seeds[0], faults=faults[0],
+                                        max_steps=args.max_steps), figures_dir=args.figures)
     except SwarmError as exc:
-        return _fail(str(exc))
-    print(format_table(task, rows))
+        return fail(prog, str(exc))
+    print(format_grid_table(task, cells, baseline="rule" if "rule" in specs else None))
+    print(f"{len(results)} tests in {wall_s:.0f} s ({args.jobs} job{'s' if args.jobs > 1 else ''})")
     if args.json is not None:
-        write_json(args.json, config, model_info, rows, results)
+        write_grid_json(args.json, grid, models, cells, results, wall_s=wall_s)
         print(f"wrote {args.json}")
+    if args.figure is not None:
+        grid_figure(task, cells, args.figure)
+        print(f"wrote {args.figure}")
     return 0
-
-
-def _load_policy(path: Path, task: str | None):
-    """A policy with q_values() from a .pt (torch) or .onnx (onnxruntime, no torch) file."""
-    from runtime.errors import ConfigError
-
-    if not path.exists():
-        raise ConfigError(f"model file {path} does not exist")
-    if path.suffix == ".onnx":
-        from runtime.policy import OnnxPolicy
-
-        policy = OnnxPolicy(path)
-        if task is not None and policy.task and policy.task != task:
-            raise ConfigError(f"{path} is a {policy.task!r} model, not {task!r}")
-        return policy, {"path": str(path), "task": policy.task, "format": "onnx", "fingerprint": policy.contract_fingerprint}
-    from training.model_io import TorchPolicy, load_model
-
-    model = load_model(path, task=task)
-    return TorchPolicy(model), {"path": str(path), "task": model.task, "format": "pt", "preset": model.preset, "seed": model.seed}
 
 
 if __name__ == "__main__":  # pragma: no cover

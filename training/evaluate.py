@@ -19,15 +19,19 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, Sequence
 
 import numpy as np
 
+from runtime.cli_args import parse_int_list
 from runtime.errors import ConfigError
 from runtime.files import atomic_write_text
+from runtime.guard import GuardConfig, SafetyGuard
 from sim_bridge.env import SwarmEnv, evaluation_seed
+from sim_bridge.faults import load_fault_profile
 from sim_bridge.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
 from sim_bridge.tasks import get_task
 
@@ -48,17 +52,63 @@ class QPolicy(Protocol):
     def q_values(self, windows: np.ndarray) -> np.ndarray: ...
 
 
+class ActionPolicy(Protocol):
+    def act_batch(self, windows: np.ndarray) -> np.ndarray: ...
+
+
+def greedy_actions(policy: QPolicy | ActionPolicy, windows: np.ndarray) -> np.ndarray:
+    """Actions [B] of a policy for windows [B, 4, 33]: its ``act_batch`` (rules, ONNX) or argmax Q."""
+    act_batch = getattr(policy, "act_batch", None)
+    if act_batch is not None:
+        return np.asarray(act_batch(windows), dtype=np.int64)
+    return np.argmax(policy.q_values(windows), axis=1).astype(np.int64)
+
+
+#: a robot has run away when it ends farther than this from every other robot (the contract's
+#: distance scale: beyond it no robot can tell another's distance) ...
+RUNAWAY_DISTANCE_M = 2.0
+#: ... unless it started that isolated and its nearest robot is no more than this farther away
+RUNAWAY_GROWTH_M = 1.0
+
+
+def nearest_distances(xy: np.ndarray) -> np.ndarray:
+    """[n] centre distance from each robot to its nearest other robot."""
+    gap = np.linalg.norm(xy[:, None, :] - xy[None, :, :], axis=2)
+    np.fill_diagonal(gap, np.inf)
+    return gap.min(axis=1)
+
+
+def runaway_robots(start_xy: np.ndarray, final_xy: np.ndarray) -> np.ndarray:
+    """[n] bool: robots that ended farther than 2 m from every other robot.
+
+    A robot that *started* more than 2 m from everyone counts only when its nearest robot
+    ended more than 1 m farther away than at the start (it drove off; it was not merely
+    left alone by a sparse start).
+    """
+    start, final = nearest_distances(start_xy), nearest_distances(final_xy)
+    return (final > RUNAWAY_DISTANCE_M) & ((start <= RUNAWAY_DISTANCE_M) | (final > start + RUNAWAY_GROWTH_M))
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     task: str
     robots: tuple[int, ...] | None = None  # None: the paper's sizes for the task
-    tests: int | None = None  # None: the paper's tests per size
+    tests: int | None = None  # None: the paper's tests per size (5 for other sizes)
     seed: int = 0
     faults: str = "none"
-    max_steps: int = 1000
+    max_steps: int | None = None  # None: max(1000, 60 n) (n = 50: 3000 steps)
     settle_ticks: int = SETTLE_TICKS
     settle_distance_m: float = SETTLE_DISTANCE_M
     snapshots: int = 5
+    guard: GuardConfig | None = None  # the runtime's safety guard between policy and wheels
+
+    def steps_for(self, n: int) -> int:
+        return self.max_steps if self.max_steps is not None else max(1000, 60 * n)
+
+    def tests_for(self, n: int) -> int:
+        if self.tests is not None:
+            return self.tests
+        return int(paper_rows(self.task).get(n, {}).get("tests", 5))
 
 
 @dataclass
@@ -73,6 +123,17 @@ class TestResult:
     settled: bool
     actions: list[list[int]] = field(default_factory=list, repr=False)
     trajectory: list[list[list[float]]] = field(default_factory=list, repr=False)
+    runaway_robots: int = 0
+    guard_stops: int = 0  # actions the guard turned into stop (0 without a guard)
+    run_seed: int = 0  # the --seed this test belongs to
+    faults: str = "none"
+    guarded: bool = False
+    policy: str = "policy"  # which policy of a comparison ran it ("policy", "rule", ...)
+
+    @property
+    def worse(self) -> bool:
+        """The swarm ended farther from the goal than it started."""
+        return self.final_dt_per_robot > self.initial_dt_per_robot
 
 
 @dataclass
@@ -85,6 +146,10 @@ class EvalRow:
     steps_to_end: float
     settled_tests: int
     paper: dict[str, float] | None
+    median_final_dt_per_robot: float = float("nan")
+    worst_final_dt_per_robot: float = float("nan")
+    worse_tests: int = 0
+    runaway_robots: int = 0
 
 
 def paper_rows(task: str) -> dict[int, dict[str, float]]:
@@ -94,17 +159,24 @@ def paper_rows(task: str) -> dict[int, dict[str, float]]:
     }
 
 
-def run_test(policy: QPolicy, config: EvalConfig, n: int, test: int, *, record: bool = False) -> TestResult:
+def run_test(policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: int, *, record: bool = False) -> TestResult:
     seed = evaluation_seed(config.seed, n, test)
-    with SwarmEnv(evaluation_env_config(config.task, n, config.max_steps, config.faults)) as env:
+    max_steps = config.steps_for(n)
+    with SwarmEnv(evaluation_env_config(config.task, n, max_steps, config.faults)) as env:
         obs, info = env.reset(seed=seed)
+        guard = SafetyGuard(n, config.guard, env.contract) if config.guard is not None else None
         initial = info["discrepancy_per_robot"]
+        start_xy = info["poses"][:, :2].copy()
         monitor = EpisodeMonitor(env.contract, config.settle_ticks, config.settle_distance_m)
         monitor.start(info["poses"])
         traj = [info["poses"].tolist()] if record else []
         actions_log: list[list[int]] = []
-        for t in range(1, config.max_steps + 1):
-            actions = np.argmax(policy.q_values(obs), axis=1).astype(np.int64)
+        guard_stops = 0
+        for t in range(1, max_steps + 1):
+            actions = greedy_actions(policy, obs)
+            if guard is not None:
+                actions, reasons = guard.filter(obs[:, -1], actions)
+                guard_stops += int(np.count_nonzero(reasons))
             obs, _, truncated, info = env.step(actions)
             if record:
                 traj.append(info["poses"].tolist())
@@ -112,34 +184,51 @@ def run_test(policy: QPolicy, config: EvalConfig, n: int, test: int, *, record: 
             if monitor.update(t, info["poses"]) or truncated:
                 break
         final = info["discrepancy_per_robot"]
-    steps_to_end = monitor.steps_to_end if monitor.settled else config.max_steps
-    return TestResult(n, test, seed, initial, final, monitor.collisions, steps_to_end, monitor.settled, actions_log, traj)
+        runaway = int(runaway_robots(start_xy, info["poses"][:, :2]).sum())
+    steps_to_end = monitor.steps_to_end if monitor.settled else max_steps
+    return TestResult(
+        n, test, seed, initial, final, monitor.collisions, steps_to_end, monitor.settled, actions_log, traj,
+        runaway_robots=runaway, guard_stops=guard_stops, run_seed=config.seed, faults=str(config.faults),
+        guarded=config.guard is not None,
+    )
 
 
-def evaluate(policy: QPolicy, config: EvalConfig, *, figures_dir: Path | None = None) -> tuple[list[EvalRow], list[TestResult]]:
+def _row(n: int, mine: Sequence[TestResult], paper: dict[str, float] | None) -> EvalRow:
+    finals = [r.final_dt_per_robot for r in mine]
+    return EvalRow(
+        n=n,
+        tests=len(mine),
+        initial_dt_per_robot=float(np.mean([r.initial_dt_per_robot for r in mine])),
+        final_dt_per_robot=float(np.mean(finals)),
+        collisions=int(sum(r.collisions for r in mine)),
+        steps_to_end=float(np.mean([r.steps_to_end for r in mine])),
+        settled_tests=int(sum(r.settled for r in mine)),
+        paper=paper,
+        median_final_dt_per_robot=float(np.median(finals)),
+        worst_final_dt_per_robot=float(np.max(finals)),
+        worse_tests=int(sum(r.worse for r in mine)),
+        runaway_robots=int(sum(r.runaway_robots for r in mine)),
+    )
+
+
+def sizes_of(config: EvalConfig) -> tuple[int, ...]:
+    """The swarm sizes an evaluation runs, each checked against the task."""
     task = get_task(config.task)
-    paper = paper_rows(config.task)
-    sizes = config.robots if config.robots is not None else tuple(paper) or tuple(range(3, 10))
+    sizes = config.robots if config.robots is not None else tuple(paper_rows(config.task)) or tuple(range(3, 10))
     for n in sizes:
         task.validate_robot_count(n)
+    return tuple(sizes)
+
+
+def evaluate(policy: QPolicy | ActionPolicy, config: EvalConfig, *, figures_dir: Path | None = None) -> tuple[list[EvalRow], list[TestResult]]:
+    """One run seed and one fault profile: a row per size (the thesis' Tables 6.6-6.9)."""
+    paper = paper_rows(config.task)
     rows: list[EvalRow] = []
     results: list[TestResult] = []
-    for n in sizes:
-        tests = config.tests if config.tests is not None else int(paper.get(n, {}).get("tests", 5))
-        mine = [run_test(policy, config, n, k, record=figures_dir is not None) for k in range(tests)]
+    for n in sizes_of(config):
+        mine = [run_test(policy, config, n, k, record=figures_dir is not None) for k in range(config.tests_for(n))]
         results.extend(mine)
-        rows.append(
-            EvalRow(
-                n=n,
-                tests=tests,
-                initial_dt_per_robot=float(np.mean([r.initial_dt_per_robot for r in mine])),
-                final_dt_per_robot=float(np.mean([r.final_dt_per_robot for r in mine])),
-                collisions=int(sum(r.collisions for r in mine)),
-                steps_to_end=float(np.mean([r.steps_to_end for r in mine])),
-                settled_tests=int(sum(r.settled for r in mine)),
-                paper=paper.get(n),
-            )
-        )
+        rows.append(_row(n, mine, paper.get(n)))
         log.info("n=%d: final D_T/n %.2f", n, rows[-1].final_dt_per_robot)
         if figures_dir is not None:
             from training.eval_figures import top_view_figure
@@ -184,13 +273,305 @@ def write_json(path: Path, config: EvalConfig, model_info: dict[str, Any], rows:
 
 
 def parse_robot_range(text: str) -> tuple[int, ...]:
-    """'3-9' -> (3..9); '4,6,8' -> (4, 6, 8)."""
+    """'3-9' -> (3..9); '4,6,8' -> (4, 6, 8); '3-9,20,50'."""
+    return parse_int_list(text, "--robots", minimum=2)
+
+
+# ================================================================================================
+# Many seeds, fault profiles, sizes and policies: the grid behind the shipped tables
+# ================================================================================================
+def load_policy(spec: str | Path, task: str | None = None) -> tuple[Any, dict[str, Any]]:
+    """A policy and a description of it from ``spec``: ``rule:<task>...``, a ``.onnx`` or a ``.pt``.
+
+    ``.onnx`` and rules need no torch.  ``task`` (when given) must match the model's own.
+    """
+    from runtime.rules import is_rule_spec, load_rule
+
+    if is_rule_spec(spec):
+        rule = load_rule(str(spec))
+        if task is not None and rule.task != task:
+            raise ConfigError(f"{spec} is the {rule.task!r} rule, not {task!r}")
+        return rule, {"path": rule.path, "task": rule.task, "format": "rule", "params": asdict(rule.params)}
+    path = Path(spec)
+    if not path.exists():
+        raise ConfigError(f"model file {path} does not exist (or give a rule: {', '.join(_rule_names())})")
+    if path.suffix == ".onnx":
+        from runtime.policy import OnnxPolicy
+
+        policy = OnnxPolicy(path)
+        if task is not None and policy.task and policy.task != task:
+            raise ConfigError(f"{path} is a {policy.task!r} model, not {task!r}")
+        return policy, {"path": str(path), "task": policy.task, "format": "onnx", "fingerprint": policy.contract_fingerprint,
+                        "training_summary": policy.training_summary}
+    from training.model_io import TorchPolicy, load_model
+
+    model = load_model(path, task=task)
+    info = {"path": str(path), "task": model.task, "format": "pt", "preset": model.preset, "seed": model.seed,
+            "commit": model.raw.get("commit", "")}
+    return TorchPolicy(model), info
+
+
+def _rule_names() -> tuple[str, ...]:
+    from runtime.rules import rule_names
+
+    return rule_names()
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """Every cell of an evaluation: fault profiles x guard off/on x sizes, each over seeds."""
+
+    task: str
+    seeds: tuple[int, ...] = (0,)
+    faults: tuple[str, ...] = ("none",)
+    robots: tuple[int, ...] | None = None  # None: the paper's sizes
+    tests: int | None = None  # None: the paper's tests per size (5 elsewhere)
+    max_steps: int | None = None  # None: max(1000, 60 n)
+    guards: tuple[bool, ...] = (False,)
+
+    def eval_config(self, seed: int, faults: str, guard: bool) -> EvalConfig:
+        return EvalConfig(
+            task=self.task, robots=self.robots, tests=self.tests, seed=seed, faults=faults,
+            max_steps=self.max_steps, guard=GuardConfig() if guard else None,
+        )
+
+
+@dataclass
+class Cell:
+    """One (policy, faults, guard, n) cell, over every seed's tests."""
+
+    policy: str
+    faults: str
+    guard: bool
+    n: int
+    seeds: int
+    tests: int
+    initial_dt_per_robot: float
+    final_dt_per_robot: float  # mean over all tests
+    median_final_dt_per_robot: float
+    worst_final_dt_per_robot: float
+    sd_over_seeds: float  # sd of the per-seed means (ddof 0; 0 with one seed)
+    settled_fraction: float
+    collisions: int
+    collisions_per_seed: float  # comparable with the paper's one run of its tests
+    worse_tests: int
+    runaway_robots: int
+    steps_to_end: float
+    guard_stops: int
+    paper: dict[str, float] | None
+
+
+_Unit = tuple[str, str, bool, int, int, int]  # policy label, faults, guard, seed, n, test
+_WORKER: dict[str, Any] = {}
+
+
+def _grid_units(grid: GridConfig, labels: Sequence[str]) -> list[_Unit]:
+    sizes = sizes_of(grid.eval_config(grid.seeds[0], grid.faults[0], False))
+    for profile in grid.faults:
+        load_fault_profile(profile)  # an unknown profile is refused before anything runs
+    tests = grid.eval_config(0, "none", False)
+    return [
+        (label, faults, guard, seed, n, k)
+        for label in labels
+        for faults in grid.faults
+        for guard in grid.guards
+        for seed in grid.seeds
+        for n in sizes
+        for k in range(tests.tests_for(n))
+    ]
+
+
+def _init_worker(specs: dict[str, str], task: str, grid: GridConfig) -> None:
     try:
-        if "-" in text:
-            lo, hi = (int(x) for x in text.split("-", 1))
-            if lo > hi:
-                raise ValueError
-            return tuple(range(lo, hi + 1))
-        return tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise ConfigError(f"--robots must look like '3-9' or '4,6,8'; got {text!r}") from None
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # .onnx and rules need no torch
+        pass
+    _WORKER["policies"] = {label: load_policy(spec, task)[0] for label, spec in specs.items()}
+    _WORKER["grid"] = grid
+
+
+def _run_unit(unit: _Unit) -> TestResult:
+    label, faults, guard, seed, n, test = unit
+    grid: GridConfig = _WORKER["grid"]
+    result = run_test(_WORKER["policies"][label], grid.eval_config(seed, faults, guard), n, test)
+    result.policy = label
+    return result
+
+
+def evaluate_grid(
+    specs: dict[str, str], grid: GridConfig, *, jobs: int = 1, progress: bool = False
+) -> list[TestResult]:
+    """Run every unit of ``grid`` for each policy in ``specs`` (label -> model path or rule name).
+
+    ``jobs`` > 1 spreads the tests over that many processes (each loads every policy once);
+    the results are the same, in the same order, whatever ``jobs`` is.
+    """
+    units = _grid_units(grid, list(specs))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(units), desc=f"swarm-eval {grid.task}", unit="test", file=sys.stderr)
+    results: list[TestResult] = []
+    try:
+        if jobs <= 1:
+            _init_worker(specs, grid.task, grid)
+            for unit in units:
+                results.append(_run_unit(unit))
+                if bar is not None:
+                    bar.update(1)
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            context = multiprocessing.get_context("fork")
+            with ProcessPoolExecutor(jobs, mp_context=context, initializer=_init_worker, initargs=(specs, grid.task, grid)) as pool:
+                for result in pool.map(_run_unit, units, chunksize=1):
+                    results.append(result)
+                    if bar is not None:
+                        bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    return results
+
+
+def summarise_cells(task: str, results: Sequence[TestResult]) -> list[Cell]:
+    """One :class:`Cell` per (policy, faults, guard, n), in the order the results came."""
+    paper = paper_rows(task)
+    groups: dict[tuple[str, str, bool, int], list[TestResult]] = {}
+    for r in results:
+        groups.setdefault((r.policy, r.faults, r.guarded, r.n), []).append(r)
+    cells = []
+    for (label, faults, guard, n), mine in groups.items():
+        finals = np.array([r.final_dt_per_robot for r in mine])
+        per_seed: dict[int, list[float]] = {}
+        for r in mine:
+            per_seed.setdefault(r.run_seed, []).append(r.final_dt_per_robot)
+        seed_means = [float(np.mean(v)) for v in per_seed.values()]
+        collisions = int(sum(r.collisions for r in mine))
+        cells.append(
+            Cell(
+                policy=label, faults=faults, guard=guard, n=n, seeds=len(per_seed), tests=len(mine),
+                initial_dt_per_robot=float(np.mean([r.initial_dt_per_robot for r in mine])),
+                final_dt_per_robot=float(finals.mean()),
+                median_final_dt_per_robot=float(np.median(finals)),
+                worst_final_dt_per_robot=float(finals.max()),
+                sd_over_seeds=float(np.std(seed_means)),
+                settled_fraction=float(np.mean([r.settled for r in mine])),
+                collisions=collisions,
+                collisions_per_seed=collisions / len(per_seed),
+                worse_tests=int(sum(r.worse for r in mine)),
+                runaway_robots=int(sum(r.runaway_robots for r in mine)),
+                steps_to_end=float(np.mean([r.steps_to_end for r in mine])),
+                guard_stops=int(sum(r.guard_stops for r in mine)),
+                paper=paper.get(n),
+            )
+        )
+    return cells
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.2f}" if abs(x) < 1e4 else f"{x:.3g}"
+
+
+def format_grid_table(task: str, cells: Sequence[Cell], *, policy: str = "policy", baseline: str | None = "rule") -> str:
+    """The per-cell comparison: the policy, the rule baseline and the paper, side by side."""
+    index = {(c.policy, c.faults, c.guard, c.n): c for c in cells}
+    mine = [c for c in cells if c.policy == policy]
+    head = (
+        f"{'faults':<6} {'guard':<5} {'n':>3} {'tests':>5} | {'init':>7} {'mean':>8} {'sd':>7} {'median':>7} {'worst':>8} "
+        f"{'settled':>7} {'coll':>5} {'worse':>5} {'run':>4} |"
+        + (f" {'rule':>7} {'coll':>5} {'run':>4} |" if baseline else "")
+        + f" {'paper':>6} {'coll':>4} | {'<=paper':>7}" + (f" {'<=rule':>6}" if baseline else "")
+    )
+    lines = [f"swarm-eval: {task}: final D_T/n per size; mean/sd/median/worst over every seed's tests, sd over seeds",
+             head, "-" * len(head)]
+    for c in mine:
+        p = c.paper
+        row = (
+            f"{c.faults:<6} {'on' if c.guard else 'off':<5} {c.n:>3d} {c.tests:>5d} | {_fmt(c.initial_dt_per_robot):>7} "
+            f"{_fmt(c.final_dt_per_robot):>8} {_fmt(c.sd_over_seeds):>7} {_fmt(c.median_final_dt_per_robot):>7} "
+            f"{_fmt(c.worst_final_dt_per_robot):>8} {c.settled_fraction * 100:>6.0f}% {c.collisions:>5d} {c.worse_tests:>5d} "
+            f"{c.runaway_robots:>4d} |"
+        )
+        b = index.get((baseline, c.faults, c.guard, c.n)) if baseline else None
+        if baseline:
+            row += f" {_fmt(b.final_dt_per_robot):>7} {b.collisions:>5d} {b.runaway_robots:>4d} |" if b else f" {'-':>7} {'-':>5} {'-':>4} |"
+        row += f" {p['final_dt_per_robot']:>6.2f} {int(p['collisions']):>4d} |" if p else f" {'-':>6} {'-':>4} |"
+        row += f" {('yes' if p and c.final_dt_per_robot <= p['final_dt_per_robot'] else 'no' if p else '-'):>7}"
+        if baseline:
+            row += f" {('yes' if b and c.final_dt_per_robot <= b.final_dt_per_robot else 'no' if b else '-'):>6}"
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def write_grid_json(
+    path: Path, grid: GridConfig, models: dict[str, dict[str, Any]], cells: Sequence[Cell], results: Sequence[TestResult],
+    *, wall_s: float | None = None,
+) -> None:
+    payload = {
+        "task": grid.task,
+        "grid": asdict(grid),
+        "models": models,
+        "definitions": DEFINITIONS,
+        "wall_s": wall_s,
+        "rows": [asdict(c) for c in cells if c.policy == "policy"],
+        "cells": [asdict(c) for c in cells],
+        "tests": [{k: v for k, v in asdict(r).items() if k not in ("actions", "trajectory")} for r in results],
+    }
+    atomic_write_text(path, json.dumps(payload, indent=2))
+
+
+#: what the table's words mean (written into every JSON)
+DEFINITIONS = {
+    "final_dt_per_robot": "D_T/n when the test ended (the swarm settled or the step limit)",
+    "settled": f"no robot centre moved more than {SETTLE_DISTANCE_M} m over {SETTLE_TICKS} ticks",
+    "collisions": "contact onsets: a pair of robots touching at a tick that did not touch at the tick before",
+    "worse": "a test that ended with a larger D_T/n than it started with",
+    "runaway": (
+        f"a robot that ended farther than {RUNAWAY_DISTANCE_M} m from every other robot (if it started that far, "
+        f"only when its nearest robot ended more than {RUNAWAY_GROWTH_M} m farther away)"
+    ),
+    "sd_over_seeds": "population sd of the per-seed mean final D_T/n",
+    "guard": "runtime.guard.SafetyGuard between policy and wheels (isolation and obstacle stops)",
+}
+
+
+def grid_figure(task: str, cells: Sequence[Cell], path: Path) -> Path:
+    """Final D_T/n against n: one panel per fault profile and guard setting; policy, rule, paper."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from runtime.files import atomic_output
+
+    panels = sorted({(c.faults, c.guard) for c in cells}, key=lambda fg: (["none", "mild", "harsh"].index(fg[0]) if fg[0] in ("none", "mild", "harsh") else 9, fg[1]))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    labels = list(dict.fromkeys(c.policy for c in cells))
+    for ax, (faults, guard) in zip(axes[0], panels):
+        for k, label in enumerate(labels):
+            mine = [c for c in cells if c.policy == label and c.faults == faults and c.guard == guard]
+            x = np.arange(len(mine)) + (k - (len(labels) - 1) / 2) * 0.18
+            ax.errorbar(x, [c.final_dt_per_robot for c in mine], yerr=[c.sd_over_seeds for c in mine], fmt="o", capsize=3, label=label)
+        sizes = [c.n for c in cells if c.policy == labels[0] and c.faults == faults and c.guard == guard]
+        paper = paper_rows(task)
+        px = [i for i, n in enumerate(sizes) if n in paper]
+        if px:
+            ax.plot(px, [paper[sizes[i]]["final_dt_per_robot"] for i in px], "k_", markersize=14, label="thesis")
+        ax.set_xticks(range(len(sizes)), [str(n) for n in sizes])
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_xlabel("robots")
+        ax.set_title(f"faults {faults}, guard {'on' if guard else 'off'}", fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("final D_T/n (mean +- sd over seeds)")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(task)
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
+    plt.close(fig)
+    return path

@@ -1,0 +1,174 @@
+"""The safety guard: a seatbelt between any policy and the wheels.
+
+The guard reads only what the policy reads (the contract's newest step block) and
+overrides the policy's action with *stop* in two cases:
+
+* **isolated**: no fresh neighbour within the contract's ``distance_scale_m`` (2 m) for
+  ``isolation_ticks`` consecutive ticks (the step block's nearest-neighbour distance
+  is the absent encoding).  A robot that has lost the swarm holds still instead of
+  driving on, so the others can find it and no robot leaves the arena;
+* **obstacle**: the action translates toward something one of its own sensors reads closer
+  than ``obstacle_distance_m`` (from the body surface): *forward* when a front sensor
+  (within 60 degrees of the heading: ps0, ps1, ps6, ps7) does, *backward* when a rear
+  sensor (within 60 degrees of the tail: ps3, ps4) does.  Rotating on the spot is always
+  allowed.
+
+The same :class:`SafetyGuard` runs in ``swarm-eval`` (batched over the swarm, on the
+environment's step blocks) and in ``swarm-runtime`` (one robot, on the step block it just
+built), so a guarded lockstep SIL run equals the guarded in-process run tick for tick.
+Both keep one counter per robot: ticks since the last fresh neighbour; :meth:`reset` (a
+new episode, a runtime whose window restarts) forgets it.
+
+The guard never *creates* motion: it only turns an action into stop.  It is on by default
+on robots (``swarm-runtime --guard off`` to switch it off) and off by default in
+``swarm-eval`` (``--guard on``), because the goals of a learned policy are measured on
+the policy alone first.  Counts of each override are kept in :attr:`SafetyGuard.counts`
+and in the runtime's stats and tick log.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from runtime.contract import CONTRACT_V1, Action, Contract
+from runtime.errors import ConfigError, UnknownNameError
+
+__all__ = [
+    "GuardConfig",
+    "SafetyGuard",
+    "GUARD_CHOICES",
+    "parse_guard",
+    "REASON_NONE",
+    "REASON_ISOLATED",
+    "REASON_OBSTACLE",
+    "REASON_NAMES",
+    "sensor_distances_m",
+    "translation_blocked",
+]
+
+REASON_NONE = 0
+REASON_ISOLATED = 1
+REASON_OBSTACLE = 2
+REASON_NAMES = ("none", "isolated", "obstacle")
+
+#: the values of ``--guard`` (one home for the CLIs that take it)
+GUARD_CHOICES = ("on", "off")
+
+#: a sensor counts as "front" (or "rear") when its ray is within this angle of the heading (tail)
+_CONE_RAD = math.radians(60.0)
+
+
+@dataclass(frozen=True)
+class GuardConfig:
+    """When the guard stops a robot (see the module docstring).
+
+    ``isolation_ticks``: consecutive ticks without a fresh neighbour within the contract's
+    ``distance_scale_m`` after which the robot is stopped (3 ticks = 0.6 s: the contract's
+    message age limit; a robot drifts at most 3 x 8 mm before it stops).
+    ``obstacle_distance_m``: a forward (backward) action is refused while a front (rear)
+    sensor reads an obstacle closer than this to the body surface.
+    """
+
+    isolation_ticks: int = 3
+    obstacle_distance_m: float = 0.02
+
+    def __post_init__(self) -> None:
+        if isinstance(self.isolation_ticks, bool) or not isinstance(self.isolation_ticks, int) or self.isolation_ticks < 1:
+            raise ConfigError(f"guard isolation_ticks must be an integer >= 1; got {self.isolation_ticks!r}")
+        if not (isinstance(self.obstacle_distance_m, (int, float)) and 0.0 <= self.obstacle_distance_m < math.inf):
+            raise ConfigError(f"guard obstacle_distance_m must be a finite number >= 0; got {self.obstacle_distance_m!r}")
+
+
+def parse_guard(value: str) -> GuardConfig | None:
+    """``--guard on|off`` -> the default :class:`GuardConfig` or None."""
+    if value == "on":
+        return GuardConfig()
+    if value == "off":
+        return None
+    raise UnknownNameError(f"--guard must be one of {', '.join(GUARD_CHOICES)}; got {value!r}")
+
+
+def sensor_distances_m(readings: np.ndarray, contract: Contract = CONTRACT_V1) -> np.ndarray:
+    """Distances (m from the body surface) back from normalised readings; ``inf`` = nothing seen.
+
+    The inverse of :func:`runtime.contract.readings_from_distances`, back on its 1 cm grid
+    (the float32 reading does not round-trip exactly: 2 cm would come back as 1.99999 cm).
+    """
+    r = np.asarray(readings, dtype=np.float64)
+    span = contract.range_max_m - contract.range_min_m
+    q = contract.reading_quantum_m
+    return np.where(r > 0.0, np.round((contract.range_min_m + (1.0 - r) * span) / q) * q, np.inf)
+
+
+def _cone_masks(contract: Contract) -> tuple[np.ndarray, np.ndarray]:
+    angles = np.asarray(contract.sensor_angles_rad, dtype=np.float64)
+    front = np.abs(angles) <= _CONE_RAD + 1e-9
+    rear = np.abs(angles) >= math.pi - _CONE_RAD - 1e-9
+    return front, rear
+
+
+def translation_blocked(
+    own_readings: np.ndarray, actions: np.ndarray, distance_m: float, contract: Contract = CONTRACT_V1
+) -> np.ndarray:
+    """[n] bool: the action drives toward an obstacle read closer than ``distance_m``.
+
+    ``own_readings`` [n, n_sensors] normalised readings, ``actions`` [n] action indices.
+    """
+    front, rear = _cone_masks(contract)
+    d = sensor_distances_m(own_readings, contract)
+    near = d < distance_m
+    acts = np.asarray(actions)
+    return ((acts == Action.FORWARD) & near[:, front].any(axis=1)) | ((acts == Action.BACKWARD) & near[:, rear].any(axis=1))
+
+
+class SafetyGuard:
+    """One counter per robot and the two override rules (see the module docstring)."""
+
+    def __init__(self, n_robots: int, config: GuardConfig = GuardConfig(), contract: Contract = CONTRACT_V1) -> None:
+        self.config = config
+        self.contract = contract
+        self._alone_ticks = np.zeros(n_robots, dtype=np.int64)
+        self.counts = {name: 0 for name in REASON_NAMES[1:]}
+        slices = contract.feature_slices()
+        self._own = slices["own_readings"]
+        self._nearest_distance = slices["neighbour1_distance"].start
+
+    @property
+    def n_robots(self) -> int:
+        return self._alone_ticks.shape[0]
+
+    def reset(self, rows: np.ndarray | None = None) -> None:
+        """Forget the isolation counters (all robots, or ``rows``)."""
+        if rows is None:
+            self._alone_ticks[:] = 0
+        else:
+            self._alone_ticks[rows] = 0
+
+    def filter(self, step_features: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(actions [n], reasons [n]) for the newest step blocks ``[n, F]`` and the policy's ``actions`` [n].
+
+        Call it once per tick per robot, with the block the action was chosen on: it advances
+        the isolation counters.  ``reasons`` holds ``REASON_*`` codes (0 = not overridden).
+        """
+        step = np.asarray(step_features, dtype=np.float32)
+        acts = np.asarray(actions, dtype=np.int64)
+        n = self.n_robots
+        if step.shape != (n, self.contract.features_per_step) or acts.shape != (n,):
+            raise ConfigError(
+                f"guard needs step features [{n}, {self.contract.features_per_step}] and actions [{n}]; "
+                f"got {step.shape} and {acts.shape}"
+            )
+        in_touch = step[:, self._nearest_distance] < self.contract.absent_neighbour_distance
+        self._alone_ticks = np.where(in_touch, 0, self._alone_ticks + 1)
+        isolated = self._alone_ticks >= self.config.isolation_ticks
+        blocked = translation_blocked(step[:, self._own], acts, self.config.obstacle_distance_m, self.contract)
+        moving = acts != Action.STOP
+        reasons = np.where(isolated & moving, REASON_ISOLATED, np.where(blocked, REASON_OBSTACLE, REASON_NONE))
+        overridden = reasons != REASON_NONE
+        if overridden.any():
+            self.counts["isolated"] += int((reasons == REASON_ISOLATED).sum())
+            self.counts["obstacle"] += int((reasons == REASON_OBSTACLE).sum())
+        return np.where(overridden, Action.STOP, acts).astype(np.int64), reasons
