@@ -101,7 +101,8 @@ def _metadata(model: LoadedModel, contract: Contract) -> dict[str, str]:
         "swarm.task": model.task,
         "swarm.toolkit_version": runtime.__version__,
         "swarm.training_summary": json.dumps(
-            {"preset": model.preset, "seed": model.seed, "source": model.path.name, **model.metrics_summary}
+            {"preset": model.preset, "seed": model.seed, "source": model.path.name, "commit": model.raw.get("commit", ""),
+             **model.metrics_summary}
         ),
     }
 

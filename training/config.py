@@ -47,10 +47,18 @@ class StageConfig:
     # random-start scale for this stage (max pairwise distance <= factor * d_r * n);
     # None = the task's own (thesis: 3).  A curriculum may start denser and widen it.
     start_spread_factor: float | None = None
+    # several scales, one drawn per episode (uniformly, like runner.fault_profiles): starts
+    # denser and sparser than the thesis' in one stage.  Empty = start_spread_factor alone.
+    start_spread_factors: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.start_spread_factor is not None and not self.start_spread_factor > 0.0:
             raise ConfigError(f"stage start_spread_factor must be > 0 or absent; got {self.start_spread_factor}")
+        object.__setattr__(self, "start_spread_factors", tuple(float(f) for f in self.start_spread_factors))
+        if any(not f > 0.0 for f in self.start_spread_factors):
+            raise ConfigError(f"stage start_spread_factors must all be > 0; got {list(self.start_spread_factors)}")
+        if self.start_spread_factors and self.start_spread_factor is not None:
+            raise ConfigError("give a stage start_spread_factor or start_spread_factors, not both")
         for name in ("robots", "episodes", "steps_per_episode"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:

@@ -64,6 +64,7 @@ from sim_bridge.tasks import TaskSpec, get_task
 from sim_bridge.twin import TwinConfig
 from training.algorithm import DoubleDQN
 from training.config import TrainConfig, check_known_keys, config_from_mapping, config_to_dict
+from training.provenance import source_commit
 from training.exploration import boltzmann_action, epsilon_greedy_action, linear_temperature
 from training.replay import PrioritizedReplay, linear_beta
 
@@ -161,7 +162,7 @@ class Trainer:
         self.next_stage = 0
         self.next_episode = 0
         self._wall_offset_s = 0.0
-        self._envs: dict[tuple[int, int, str], SwarmEnv] = {}
+        self._envs: dict[tuple[int, int, str, float | None], SwarmEnv] = {}
         task = get_task(config.task)
         self.reward_config = RewardConfig(moving_penalty=task.moving_penalty, collision_penalty=task.collision_penalty)
         self.reward_task = reward_task(task, config.reward_task_params)
@@ -208,6 +209,9 @@ class Trainer:
 
     def _begin_stage(self, stage_idx: int) -> None:
         stage = self.config.stages[stage_idx]
+        for env in self._envs.values():  # a stage's worlds are not used by the next one
+            env.close()
+        self._envs.clear()
         if stage_idx > 0:
             # thesis 5.1: stage j starts from the TARGET network of stage j-1
             self.algo.load_target_into_both({k: v.clone() for k, v in self.algo.target.state_dict().items()})
@@ -216,13 +220,13 @@ class Trainer:
         log.info("stage %d: %d robots, %d episodes x %d steps, T_B=%s, lr=%s", stage_idx + 1, stage.robots,
                  stage.episodes, stage.steps_per_episode, stage.initial_temperature, stage.learning_rate)
 
-    def _env(self, stage_idx: int, profile: str) -> SwarmEnv:
+    def _env(self, stage_idx: int, profile: str, spread: float | None) -> SwarmEnv:
         stage = self.config.stages[stage_idx]
-        key = (stage.robots, stage.steps_per_episode, profile, stage.start_spread_factor)
+        key = (stage.robots, stage.steps_per_episode, profile, spread)
         if key not in self._envs:
             twin = None
-            if stage.start_spread_factor is not None:
-                twin = TwinConfig(n_robots=stage.robots, start_spread_factor=stage.start_spread_factor)
+            if spread is not None:
+                twin = TwinConfig(n_robots=stage.robots, start_spread_factor=spread)
             self._envs[key] = SwarmEnv(
                 EnvConfig(
                     task=self.config.task,
@@ -244,7 +248,9 @@ class Trainer:
         temperature = linear_temperature(stage.initial_temperature, episode, stage.episodes)
         profiles = runner.fault_profiles
         profile = profiles[int(self.explore_rng.integers(len(profiles)))] if len(profiles) > 1 else profiles[0]
-        env = self._env(stage_idx, profile)
+        spreads = stage.start_spread_factors
+        spread = spreads[int(self.explore_rng.integers(len(spreads)))] if spreads else stage.start_spread_factor
+        env = self._env(stage_idx, profile, spread)
         obs, info = env.reset(seed=episode_seed(cfg.seed, stage_idx, episode))
         batch_size = cfg.learner.batch_size
         warmup = max(batch_size, runner.min_replay_before_learning)
@@ -392,6 +398,7 @@ class Trainer:
             "contract_json": self.contract.to_json(),
             "weights": {k: v.clone() for k, v in self.algo.target.state_dict().items()},
             "metrics_summary_json": json.dumps(summarise(self.metrics)),
+            "commit": source_commit(),
         }
         path = self.out_dir / "model.pt"
         with atomic_output(path) as tmp:

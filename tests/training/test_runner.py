@@ -251,3 +251,28 @@ def test_max_episodes_between_checkpoints_still_checkpoints_what_ran(tmp_path):
     assert len(list(csv.DictReader((out / "metrics.csv").open()))) == 3
     resumed = Trainer(cfg, out, resume=True)
     assert (resumed.next_stage, resumed.next_episode) == (0, 3)
+
+
+def test_a_stage_can_mix_start_spreads_per_episode_and_the_model_records_its_commit(tmp_path):
+    base = tiny_config("dispersion", episodes=6, steps=3)
+    spreads = (1.5, 8.0)
+    stage = dataclasses.replace(base.stages[0], robots=4, start_spread_factors=spreads)
+    trainer = Trainer(dataclasses.replace(base, stages=(stage,)), tmp_path / "run")
+    starts = []
+    original = trainer._env
+
+    def spy(stage_idx, profile, spread):
+        env = original(stage_idx, profile, spread)
+        starts.append(spread)
+        return env
+
+    trainer._env = spy
+    model = trainer.run()
+    assert set(starts) == set(spreads), "both start scales were drawn"
+    state = torch.load(model, weights_only=True)
+    assert state["commit"] == "unknown" or len(state["commit"].removesuffix("+dirty")) == 40
+    with pytest.raises(ConfigError, match="start_spread_factors must all be > 0"):
+        StageConfig(robots=3, episodes=1, steps_per_episode=1, initial_temperature=1.0, learning_rate=1e-3, start_spread_factors=(0.0,))
+    with pytest.raises(ConfigError, match="not both"):
+        StageConfig(robots=3, episodes=1, steps_per_episode=1, initial_temperature=1.0, learning_rate=1e-3,
+                    start_spread_factor=2.0, start_spread_factors=(3.0,))
