@@ -13,8 +13,9 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any, NoReturn, TextIO
+from typing import Any, TextIO
 
+from runtime.cli_args import OneLineParser, UsageError, fail
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
@@ -64,17 +65,8 @@ exit codes: 0 clean stop (SIGINT/SIGTERM/--max-ticks; stop sent first), 2 refuse
 """
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line, not usage + message
-        raise _UsageError(message)
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog=PROG,
         description="Run one robot's policy: SensorFrames in, WheelCommands out, neighbour states shared.",
         epilog=EPILOG,
@@ -107,8 +99,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fail(message: str) -> int:
-    print(f"{PROG}: error: {message}", file=sys.stderr)
-    return 2
+    return fail(PROG, message)
 
 
 def default_firmware_address(link: str, robot_id: int, port_base: int | None = None) -> str:
@@ -164,7 +155,7 @@ def _open(address: str, robot_id: int, role: str, signing_key: Path | None) -> A
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
-    except _UsageError as exc:
+    except UsageError as exc:
         return _fail(str(exc))
     level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)

@@ -15,8 +15,9 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
+from runtime.cli_args import OneLineParser, UsageError, fail
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import GUARD_CHOICES
 
@@ -25,15 +26,6 @@ __all__ = ["sim_main", "sil_main"]
 log = logging.getLogger("sim_bridge.cli")
 
 _SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
-
-
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # one line, not usage + message
-        raise _UsageError(message)
 
 
 def _robot_at_tick(text: str) -> tuple[int, int]:
@@ -70,14 +62,12 @@ def _logging(verbose: bool, quiet: bool = False) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
 
 
-def _fail(prog: str, message: str, code: int = 2) -> int:
-    print(f"{prog}: error: {message}", file=sys.stderr)
-    return code
+_fail = fail
 
 
 # ---- swarm-sim ---------------------------------------------------------------------------------
 def _sim_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog="swarm-sim",
         description="Run the twin and the firmware side of every robot's link (the SIL bridge); "
                     "start one swarm-runtime per robot against it (or use swarm-sil, which does both).",
@@ -100,7 +90,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     prog = "swarm-sim"
     try:
         args = _sim_parser().parse_args(argv)
-    except _UsageError as exc:
+    except UsageError as exc:
         return _fail(prog, str(exc))
     _logging(args.verbose, args.quiet)
     from runtime.files import check_output_path
@@ -174,7 +164,7 @@ def sim_main(argv: list[str] | None = None) -> int:
 
 # ---- swarm-sil ---------------------------------------------------------------------------------
 def _sil_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = OneLineParser(
         prog="swarm-sil",
         description="Software in the loop: the bridge and one swarm-runtime process per robot on this "
                     "machine, real sockets; prints the episode's figures and writes the trajectory figure.",
@@ -218,7 +208,7 @@ def sil_main(argv: list[str] | None = None) -> int:
     prog = "swarm-sil"
     try:
         args = _sil_parser().parse_args(argv)
-    except _UsageError as exc:
+    except UsageError as exc:
         return _fail(prog, str(exc))
     _logging(args.verbose, quiet=not args.verbose)
     from sim_bridge.sil import SilConfig, SilError, SilRun, format_report, run_sil

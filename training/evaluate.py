@@ -11,8 +11,18 @@ than 1 cm over 10 ticks (2 s), rotating on the spot counts as settled, *steps to
 the tick at which the swarm last moved (``max_steps`` if it never settled).  Evaluation
 never ends an episode on a collision (training does).
 
-The policy is anything with ``q_values(windows [B, 4, 33]) -> [B, 5]``: a torch
-model (``.pt``) or, with the export issue, an ONNX model (no torch needed).
+The policy is anything with ``act_batch(windows [B, 4, 33]) -> [B]`` (an ONNX model, a
+rule of :mod:`runtime.rules`; no torch needed) or ``q_values(windows) -> [B, 5]`` (a torch
+``.pt``, greedy).  With ``EvalConfig.guard`` the runtime's :class:`runtime.guard.SafetyGuard`
+sits between policy and wheels, as on a robot.
+
+Beyond the thesis' figures each test records *runaway robots* (a robot that ended farther
+than 2 m, the contract's distance scale, from every other robot; one that started that
+isolated counts only if its nearest robot ended more than 1 m farther away) and whether it
+ended *worse* than it started.  :func:`evaluate_grid` runs a policy (and the rule baseline)
+over run seeds x fault profiles x guard off/on x sizes, in parallel processes if asked, and
+:func:`summarise_cells` reduces it to one :class:`Cell` per (policy, faults, guard, n): mean,
+median, worst, sd over seeds, settled fraction, collisions, worse tests, runaways.
 """
 
 from __future__ import annotations
@@ -93,7 +103,7 @@ def runaway_robots(start_xy: np.ndarray, final_xy: np.ndarray) -> np.ndarray:
 class EvalConfig:
     task: str
     robots: tuple[int, ...] | None = None  # None: the paper's sizes for the task
-    tests: int | None = None  # None: the paper's tests per size (5 for other sizes)
+    tests: int | None = None  # None: the paper's tests per size (tests_beyond_paper for other sizes)
     seed: int = 0
     faults: str = "none"
     max_steps: int | None = None  # None: max(1000, 60 n) (n = 50: 3000 steps)
@@ -101,6 +111,7 @@ class EvalConfig:
     settle_distance_m: float = SETTLE_DISTANCE_M
     snapshots: int = 5
     guard: GuardConfig | None = None  # the runtime's safety guard between policy and wheels
+    tests_beyond_paper: int = 5  # tests per size the thesis did not evaluate (tests=None)
 
     def steps_for(self, n: int) -> int:
         return self.max_steps if self.max_steps is not None else max(1000, 60 * n)
@@ -108,7 +119,7 @@ class EvalConfig:
     def tests_for(self, n: int) -> int:
         if self.tests is not None:
             return self.tests
-        return int(paper_rows(self.task).get(n, {}).get("tests", 5))
+        return int(paper_rows(self.task).get(n, {}).get("tests", self.tests_beyond_paper))
 
 
 @dataclass
@@ -328,11 +339,12 @@ class GridConfig:
     tests: int | None = None  # None: the paper's tests per size (5 elsewhere)
     max_steps: int | None = None  # None: max(1000, 60 n)
     guards: tuple[bool, ...] = (False,)
+    tests_beyond_paper: int = 5
 
     def eval_config(self, seed: int, faults: str, guard: bool) -> EvalConfig:
         return EvalConfig(
             task=self.task, robots=self.robots, tests=self.tests, seed=seed, faults=faults,
-            max_steps=self.max_steps, guard=GuardConfig() if guard else None,
+            max_steps=self.max_steps, guard=GuardConfig() if guard else None, tests_beyond_paper=self.tests_beyond_paper,
         )
 
 
