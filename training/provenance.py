@@ -1,9 +1,10 @@
 """Where a trained model came from: the source commit it was trained at.
 
 ``source_commit()`` is ``git rev-parse HEAD`` of the checkout the toolkit is imported from,
-with ``+dirty`` when a tracked file differs from that commit (the weights then come from code
-no commit holds), or ``"unknown"`` outside a git checkout (an installed wheel).  Training
-writes it into ``model.pt`` (key ``commit``); ``swarm-export`` carries it into the ONNX
+with ``+dirty`` when a tracked file of the code that decides the weights (``runtime/``,
+``sim_bridge/``, ``training/``) differs from that commit (the weights then come from code no
+commit holds), or ``"unknown"`` outside a git checkout (an installed wheel).  Training takes
+it when a run starts and writes it into ``model.pt`` (key ``commit``); ``swarm-export`` carries it into the ONNX
 metadata through the training summary, and ``scripts/verify_shipped.py`` reports it.
 """
 
@@ -15,6 +16,8 @@ from pathlib import Path
 __all__ = ["source_commit"]
 
 _ROOT = Path(__file__).resolve().parent.parent
+#: the packages whose code decides what a training run produces
+_CODE = ("runtime", "sim_bridge", "training")
 
 
 def source_commit() -> str:
@@ -24,7 +27,7 @@ def source_commit() -> str:
 
     try:
         sha = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", *_CODE))
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return f"{sha}+dirty" if dirty else sha

@@ -138,6 +138,7 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.contract = contract
         self.progress = progress
+        self.commit = source_commit()  # the code this run starts from (recorded in model.pt)
         get_task(config.task).validate_robot_count(config.stages[0].robots)
         for stage in config.stages:
             get_task(config.task).validate_robot_count(stage.robots)
@@ -398,7 +399,7 @@ class Trainer:
             "contract_json": self.contract.to_json(),
             "weights": {k: v.clone() for k, v in self.algo.target.state_dict().items()},
             "metrics_summary_json": json.dumps(summarise(self.metrics)),
-            "commit": source_commit(),
+            "commit": self.commit,
         }
         path = self.out_dir / "model.pt"
         with atomic_output(path) as tmp:
