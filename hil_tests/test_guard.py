@@ -43,12 +43,12 @@ def test_guarded_lockstep_sil_equals_the_guarded_in_process_run_while_the_guard_
     s = report.summary
     assert s["actions"] == ref.actions
     np.testing.assert_array_equal(np.asarray(s["trajectory"]), np.asarray(ref.trajectory))
-    # the runtimes counted exactly the overrides the in-process guard made
+    # the runtimes counted exactly the overrides the in-process guard made, and the report shows them
     counted = 0
     for k in range(1, n + 1):
         stats = [line for line in read_jsonl(logs / f"robot{k}.jsonl") if line.get("event") == "tick"][-1]["stats"]
         counted += stats["guard_isolated"] + stats["guard_obstacle"]
-    assert counted == ref.guard_stops
+    assert counted == ref.guard_stops == sum(r.guard_stops for r in report.robots)
 
 
 def test_a_rule_policy_runs_in_every_runtime_process_without_torch(used, tmp_path, monkeypatch):
