@@ -5,6 +5,7 @@
     python scripts/ship_policies.py train    [--tasks dispersion,chain] [--preset fast] [--seed 0]
     python scripts/ship_policies.py verify   [--tasks ...]     # retrain, compare bit for bit
     python scripts/ship_policies.py evaluate [--tasks ...] [--jobs 2]   # eval JSON, figures, README table
+    python scripts/ship_policies.py validate MODEL [MODEL ...]   # the selection figure of a candidate
 
 ``train`` runs ``swarm-train --task T --preset P --seed S`` into ``runs/ship/T`` and copies
 ``model.pt``, ``metrics.csv`` and ``training.png`` to ``models/T.*``; ``swarm-export`` then writes
@@ -14,6 +15,11 @@ it was trained at.
 ``verify`` retrains each shipped model from the preset and seed it records into a temporary
 folder and checks that every weight tensor is bit-identical to ``models/T.pt`` and that the
 preset file still holds the config the model was trained with.  Exit 1 on any difference.
+
+``validate`` is how candidate presets were compared before one was shipped: validation run
+seeds 100-102 (never the reported 1-5), the thesis' sizes and tests, faults none and mild,
+the policy alone; it prints the mean final D_T/n over sizes per profile, the worst test and
+the runaway robots.
 
 ``evaluate`` is the shipped evaluation of ``runtime/models/T.onnx`` (regenerates ``models/T.eval.json``, ``models/T.eval.png``
 and the README table between its markers): run seeds 1-5 (never seed 0, the one the presets
@@ -41,6 +47,8 @@ EVAL_SEEDS = (1, 2, 3, 4, 5)
 EVAL_FAULTS = ("none", "mild", "harsh")
 LARGE_SIZES = (20, 50)
 TESTS_AT_LARGE_SIZES = 2
+VALIDATION_SEEDS = (100, 101, 102)
+VALIDATION_FAULTS = ("none", "mild")
 TABLE_START, TABLE_END = "<!-- shipped-table:start -->", "<!-- shipped-table:end -->"
 
 
@@ -115,6 +123,24 @@ def evaluate(tasks: list[str], jobs: int) -> None:
     _write_readme_table()
 
 
+def validate(models: list[str], jobs: int) -> None:
+    import numpy as np
+
+    from training.evaluate import GridConfig, evaluate_grid, load_policy, summarise_cells
+
+    for model in models:
+        task = load_policy(model)[1]["task"]
+        grid = GridConfig(task=task, seeds=VALIDATION_SEEDS, faults=VALIDATION_FAULTS)
+        cells = summarise_cells(task, evaluate_grid({"policy": model}, grid, jobs=jobs))
+        parts = []
+        for faults in VALIDATION_FAULTS:
+            mine = [c for c in cells if c.faults == faults]
+            parts.append(f"{faults} {np.mean([c.final_dt_per_robot for c in mine]):.2f} "
+                         f"(worst {max(c.worst_final_dt_per_robot for c in mine):.1f}, "
+                         f"runaway {sum(c.runaway_robots for c in mine)})")
+        print(f"{model}: validation mean final D_T/n: " + "; ".join(parts), flush=True)
+
+
 def _write_readme_table() -> None:
     """The README's shipped-policy table, from every models/<task>.eval.json."""
     import numpy as np
@@ -175,7 +201,8 @@ def _write_readme_table() -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("train", "verify", "evaluate", "table"))
+    parser.add_argument("what", choices=("train", "verify", "evaluate", "validate", "table"))
+    parser.add_argument("models", nargs="*", help="validate: model files (.pt or .onnx)")
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all four)")
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--seed", type=int, default=0)
@@ -192,6 +219,8 @@ def main() -> int:
         return verify(tasks)
     elif args.what == "evaluate":
         evaluate(tasks, args.jobs)
+    elif args.what == "validate":
+        validate(args.models, args.jobs)
     else:
         _write_readme_table()
     return 0
