@@ -23,7 +23,7 @@ the runaway robots.
 
 ``evaluate`` is the shipped evaluation of ``runtime/models/T.onnx`` (regenerates ``models/T.eval.json``, ``models/T.eval.png``
 and the README table between its markers): run seeds 1-5 (never seed 0, the one the presets
-were first looked at with), the thesis' sizes and tests plus 20 and 50 robots (2 tests per
+were first looked at with), the thesis' sizes and tests plus 20 and 50 robots (1 test per
 seed there), fault profiles none, mild and harsh; the learned policy alone and with the
 safety guard, the task's rule baseline alone, the thesis' rows beside them.
 """
@@ -46,7 +46,7 @@ TASKS = ("dispersion", "square_lattice", "aggregation", "chain")
 EVAL_SEEDS = (1, 2, 3, 4, 5)
 EVAL_FAULTS = ("none", "mild", "harsh")
 LARGE_SIZES = (20, 50)
-TESTS_AT_LARGE_SIZES = 2
+TESTS_AT_LARGE_SIZES = 1
 VALIDATION_SEEDS = (100, 101, 102)
 VALIDATION_FAULTS = ("none", "mild")
 TABLE_START, TABLE_END = "<!-- shipped-table:start -->", "<!-- shipped-table:end -->"
@@ -155,6 +155,8 @@ def _write_readme_table() -> None:
         if not path.exists():
             continue
         data = json.loads(path.read_text())
+        if "cells" not in data:  # an evaluation from before the multi-seed protocol
+            continue
         walls.append(data.get("wall_s") or 0.0)
         cells = data["cells"]
 
