@@ -237,10 +237,11 @@ def check_parity(model: LoadedModel, onnx_path: Path, *, rollout: int = 8000, ra
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
     import sys
 
-    parser = argparse.ArgumentParser(
+    from runtime.cli_args import OneLineParser, UsageError, fail
+
+    parser = OneLineParser(
         prog="swarm-export",
         description="Export a trained model.pt to a self-describing ONNX policy and check parity with torch.",
     )
@@ -249,7 +250,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
     parser.add_argument("--check", action="store_true", help="only check an existing export against the model (no writing)")
     parser.add_argument("--windows", type=int, default=12000, help="parity windows (>= 10000 recommended)")
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        return fail("swarm-export", str(exc))
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     try:
         if not 7 <= args.opset <= 21:
@@ -266,11 +270,10 @@ def main(argv: list[str] | None = None) -> int:
         rollout = max(1, int(args.windows * 2 / 3))
         report = check_parity(model, out, rollout=rollout, random=max(1, args.windows - rollout))
     except SwarmError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return fail("swarm-export", str(exc))
     print(report.text())
     if not report.ok:
-        print("error: parity check FAILED", file=sys.stderr)
+        print("swarm-export: error: parity check FAILED", file=sys.stderr)
         return 1
     return 0
 
