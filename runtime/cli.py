@@ -91,7 +91,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--log", type=Path, metavar="FILE", help="append a JSON line per tick (inputs, action, latency, link stats)")
     p.add_argument("--max-ticks", type=int, metavar="K", help="stop (sending stop) after K policy steps")
     p.add_argument("--guard", default="on", metavar="on|off",
-                   help="safety guard: stop when no neighbour is heard within 2 m for 3 ticks or an obstacle "
+                   help="safety guard: stop when no neighbour is heard within 1.5 m for 3 ticks or an obstacle "
                         "is closer than 2 cm ahead (default on; see docs/protocol.md)")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")

@@ -3,10 +3,12 @@
 The guard reads only what the policy reads (the contract's newest step block) and
 overrides the policy's action with *stop* in two cases:
 
-* **isolated**: no fresh neighbour within the contract's ``distance_scale_m`` (2 m) for
-  ``isolation_ticks`` consecutive ticks (the step block's nearest-neighbour distance
-  is the absent encoding).  A robot that has lost the swarm holds still instead of
-  driving on, so the others can find it and no robot leaves the arena;
+* **isolated**: no fresh neighbour within ``isolation_distance_m`` (1.5 m) for
+  ``isolation_ticks`` consecutive ticks (read from the step block's nearest-neighbour
+  distance; beyond the contract's ``distance_scale_m`` of 2 m a neighbour is the absent
+  encoding).  A robot that is losing the swarm holds still instead of driving on, so the
+  others can find it and it stops well inside the 2 m beyond which nobody can tell how far
+  it is (the evaluation's "runaway");
 * **obstacle**: the action translates toward something one of its own sensors reads closer
   than ``obstacle_distance_m`` (from the body surface): *forward* when a front sensor
   (within 60 degrees of the heading: ps0, ps1, ps6, ps7) does, *backward* when a rear
@@ -65,19 +67,24 @@ _CONE_RAD = math.radians(60.0)
 class GuardConfig:
     """When the guard stops a robot (see the module docstring).
 
-    ``isolation_ticks``: consecutive ticks without a fresh neighbour within the contract's
-    ``distance_scale_m`` after which the robot is stopped (3 ticks = 0.6 s: the contract's
+    ``isolation_ticks``: consecutive ticks without a fresh neighbour within
+    ``isolation_distance_m`` after which the robot is stopped (3 ticks = 0.6 s: the contract's
     message age limit; a robot drifts at most 3 x 8 mm before it stops).
+    ``isolation_distance_m``: at most the contract's ``distance_scale_m`` (2 m); 1.5 m keeps a
+    stopped robot half a metre inside it.
     ``obstacle_distance_m``: a forward (backward) action is refused while a front (rear)
     sensor reads an obstacle closer than this to the body surface.
     """
 
     isolation_ticks: int = 3
+    isolation_distance_m: float = 1.5
     obstacle_distance_m: float = 0.02
 
     def __post_init__(self) -> None:
         if isinstance(self.isolation_ticks, bool) or not isinstance(self.isolation_ticks, int) or self.isolation_ticks < 1:
             raise ConfigError(f"guard isolation_ticks must be an integer >= 1; got {self.isolation_ticks!r}")
+        if not (isinstance(self.isolation_distance_m, (int, float)) and 0.0 < self.isolation_distance_m < math.inf):
+            raise ConfigError(f"guard isolation_distance_m must be a finite number > 0; got {self.isolation_distance_m!r}")
         if not (isinstance(self.obstacle_distance_m, (int, float)) and 0.0 <= self.obstacle_distance_m < math.inf):
             raise ConfigError(f"guard obstacle_distance_m must be a finite number >= 0; got {self.obstacle_distance_m!r}")
 
@@ -132,9 +139,16 @@ class SafetyGuard:
         self.contract = contract
         self._alone_ticks = np.zeros(n_robots, dtype=np.int64)
         self.counts = {name: 0 for name in REASON_NAMES[1:]}
+        if config.isolation_distance_m > contract.distance_scale_m:
+            raise ConfigError(
+                f"guard isolation_distance_m {config.isolation_distance_m} m exceeds the contract's distance_scale_m "
+                f"{contract.distance_scale_m} m: the policy's input cannot tell distances beyond it"
+            )
         slices = contract.feature_slices()
         self._own = slices["own_readings"]
         self._nearest_distance = slices["neighbour1_distance"].start
+        # the step block holds min(d, scale) / scale; compare in that unit
+        self._touch_below = config.isolation_distance_m / contract.distance_scale_m
 
     @property
     def n_robots(self) -> int:
@@ -161,7 +175,7 @@ class SafetyGuard:
                 f"guard needs step features [{n}, {self.contract.features_per_step}] and actions [{n}]; "
                 f"got {step.shape} and {acts.shape}"
             )
-        in_touch = step[:, self._nearest_distance] < self.contract.absent_neighbour_distance
+        in_touch = step[:, self._nearest_distance] < np.float32(self._touch_below)
         self._alone_ticks = np.where(in_touch, 0, self._alone_ticks + 1)
         isolated = self._alone_ticks >= self.config.isolation_ticks
         blocked = translation_blocked(step[:, self._own], acts, self.config.obstacle_distance_m, self.contract)

@@ -38,7 +38,7 @@ the first one at start, so a ``udpin`` peer learns where to reply.
 
 Safety guard (on by default, ``RuntimeConfig.guard``; ``swarm-runtime --guard off``).  Between
 the policy and the WheelCommand, :class:`runtime.guard.SafetyGuard` turns the action into stop
-when no fresh neighbour has been within 2 m for 3 ticks, or when it would drive toward an
+when no fresh neighbour has been within 1.5 m for 3 ticks, or when it would drive toward an
 obstacle read closer than 2 cm; the same code runs in ``swarm-eval --guard on``.  Each override
 is counted (``guard_isolated``, ``guard_obstacle``) and the tick log shows ``policy_action``
 beside ``action``.  The window's "previous action" is the action sent.

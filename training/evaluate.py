@@ -16,9 +16,10 @@ rule of :mod:`runtime.rules`; no torch needed) or ``q_values(windows) -> [B, 5]`
 ``.pt``, greedy).  With ``EvalConfig.guard`` the runtime's :class:`runtime.guard.SafetyGuard`
 sits between policy and wheels, as on a robot.
 
-Beyond the thesis' figures each test records *runaway robots* (a robot that ended farther
-than 2 m, the contract's distance scale, from every other robot; one that started that
-isolated counts only if its nearest robot ended more than 1 m farther away) and whether it
+Beyond the thesis' figures each test records *runaway robots* (a live robot that ended
+farther than 2 m, the contract's distance scale, from every other robot; one that started
+that isolated counts only if its nearest robot ended more than 1 m farther away; a robot
+the fault model failed never counts) and whether it
 ended *worse* than it started.  :func:`evaluate_grid` runs a policy (and the rule baseline)
 over run seeds x fault profiles x guard off/on x sizes, in parallel processes if asked, and
 :func:`summarise_cells` reduces it to one :class:`Cell` per (policy, faults, guard, n): mean,
@@ -88,15 +89,17 @@ def nearest_distances(xy: np.ndarray) -> np.ndarray:
     return gap.min(axis=1)
 
 
-def runaway_robots(start_xy: np.ndarray, final_xy: np.ndarray) -> np.ndarray:
-    """[n] bool: robots that ended farther than 2 m from every other robot.
+def runaway_robots(start_xy: np.ndarray, final_xy: np.ndarray, alive: np.ndarray | None = None) -> np.ndarray:
+    """[n] bool: live robots that ended farther than 2 m from every other robot.
 
     A robot that *started* more than 2 m from everyone counts only when its nearest robot
     ended more than 1 m farther away than at the start (it drove off; it was not merely
-    left alone by a sparse start).
+    left alone by a sparse start).  A robot the fault model failed (``alive`` False) never
+    counts: it cannot drive, it can only be left behind.
     """
     start, final = nearest_distances(start_xy), nearest_distances(final_xy)
-    return (final > RUNAWAY_DISTANCE_M) & ((start <= RUNAWAY_DISTANCE_M) | (final > start + RUNAWAY_GROWTH_M))
+    out = (final > RUNAWAY_DISTANCE_M) & ((start <= RUNAWAY_DISTANCE_M) | (final > start + RUNAWAY_GROWTH_M))
+    return out if alive is None else out & np.asarray(alive, dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -195,7 +198,7 @@ def run_test(policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: i
             if monitor.update(t, info["poses"]) or truncated:
                 break
         final = info["discrepancy_per_robot"]
-        runaway = int(runaway_robots(start_xy, info["poses"][:, :2]).sum())
+        runaway = int(runaway_robots(start_xy, info["poses"][:, :2], info["alive"]).sum())
     steps_to_end = monitor.steps_to_end if monitor.settled else max_steps
     return TestResult(
         n, test, seed, initial, final, monitor.collisions, steps_to_end, monitor.settled, actions_log, traj,
@@ -544,8 +547,8 @@ DEFINITIONS = {
     "collisions": "contact onsets: a pair of robots touching at a tick that did not touch at the tick before",
     "worse": "a test that ended with a larger D_T/n than it started with",
     "runaway": (
-        f"a robot that ended farther than {RUNAWAY_DISTANCE_M} m from every other robot (if it started that far, "
-        f"only when its nearest robot ended more than {RUNAWAY_GROWTH_M} m farther away)"
+        f"a live robot that ended farther than {RUNAWAY_DISTANCE_M} m from every other robot (if it started that far, "
+        f"only when its nearest robot ended more than {RUNAWAY_GROWTH_M} m farther away); a failed robot never counts"
     ),
     "sd_over_seeds": "population sd of the per-seed mean final D_T/n",
     "guard": "runtime.guard.SafetyGuard between policy and wheels (isolation and obstacle stops)",

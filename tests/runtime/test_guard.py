@@ -88,14 +88,18 @@ def test_a_stuck_front_sensor_makes_the_guarded_runtime_stop():
     assert cmds[-1].action == Action.STOP and rt.stats.guard_isolated >= 1
 
 
-def test_a_robot_that_hears_a_neighbour_within_two_metres_is_left_alone():
+def test_a_robot_that_hears_a_neighbour_within_the_isolation_distance_is_left_alone():
     guard = SafetyGuard(1)
+    assert GuardConfig().isolation_distance_m == 1.5
     for _ in range(10):
-        actions, reasons = guard.filter(_step(neighbour_at=(1.9, 0.0)), np.array([Action.FORWARD]))
+        actions, reasons = guard.filter(_step(neighbour_at=(1.45, 0.0)), np.array([Action.FORWARD]))
         assert actions[0] == Action.FORWARD and reasons[0] == REASON_NONE
-    # beyond the contract's distance scale the neighbour block is "absent": isolated after K ticks
-    reasons = [guard.filter(_step(neighbour_at=(2.5, 0.0)), np.array([Action.FORWARD]))[1][0] for _ in range(4)]
-    assert reasons == [REASON_NONE, REASON_NONE, REASON_ISOLATED, REASON_ISOLATED]
+    # heard, but farther than 1.5 m: isolated after K ticks (it stops well inside the 2 m beyond
+    # which the contract cannot tell distances); beyond 2 m the block is the absent encoding
+    for far in (1.6, 2.5):
+        guard.reset()
+        reasons = [guard.filter(_step(neighbour_at=(far, 0.0)), np.array([Action.FORWARD]))[1][0] for _ in range(4)]
+        assert reasons == [REASON_NONE, REASON_NONE, REASON_ISOLATED, REASON_ISOLATED]
 
 
 @pytest.mark.parametrize(
@@ -135,3 +139,5 @@ def test_bad_guard_settings_are_refused_with_what_is_valid():
         GuardConfig(isolation_ticks=0)
     with pytest.raises(ConfigError, match="obstacle_distance_m"):
         GuardConfig(obstacle_distance_m=-1.0)
+    with pytest.raises(ConfigError, match="exceeds the contract's distance_scale_m"):
+        SafetyGuard(1, GuardConfig(isolation_distance_m=3.0))

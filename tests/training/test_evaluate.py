@@ -32,6 +32,8 @@ def test_a_runaway_is_a_robot_that_ends_beyond_two_metres_of_everyone():
     assert runaway_robots(start, final).tolist() == [True, False, False, False]
     final[3] = [9.0, 9.0]  # started alone and drove off
     assert runaway_robots(start, final).tolist() == [True, False, False, True]
+    # a robot the fault model failed cannot drive: it is left behind, not a runaway
+    assert runaway_robots(start, final, np.array([False, True, True, True])).tolist() == [False, False, False, True]
 
 
 def test_the_rule_baseline_disperses_and_settles_without_collisions_or_runaways():
