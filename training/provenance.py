@@ -2,7 +2,7 @@
 
 ``source_commit()`` is ``git rev-parse HEAD`` of the checkout the toolkit is imported from,
 with ``+dirty`` when a tracked file of the code that decides the weights (``runtime/``,
-``sim_bridge/``, ``training/``) differs from that commit (the weights then come from code no
+``sim_bridge/``, ``training/``; not the shipped ``runtime/models/``) differs from that commit (the weights then come from code no
 commit holds), or ``"unknown"`` outside a git checkout (an installed wheel).  Training takes
 it when a run starts and writes it into ``model.pt`` (key ``commit``); ``swarm-export`` carries it into the ONNX
 metadata through the training summary, and ``scripts/verify_shipped.py`` reports it.
@@ -16,8 +16,8 @@ from pathlib import Path
 __all__ = ["source_commit"]
 
 _ROOT = Path(__file__).resolve().parent.parent
-#: the packages whose code decides what a training run produces
-_CODE = ("runtime", "sim_bridge", "training")
+#: the code that decides what a training run produces (shipped model files are not code)
+_CODE = ("runtime", "sim_bridge", "training", ":(exclude)runtime/models")
 
 
 def source_commit() -> str:
