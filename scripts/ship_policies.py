@@ -191,8 +191,9 @@ def _write_readme_table() -> None:
         )
     lines.append("")
     lines.append(f"Seeds {EVAL_SEEDS[0]}-{EVAL_SEEDS[-1]}, the thesis' tests per size ({TESTS_AT_LARGE_SIZES} per seed at "
-                 f"n = 20, 50), faults none / mild / harsh; {sum(walls) / 60:.0f} min on this machine for all four "
-                 "(`python scripts/ship_policies.py evaluate --jobs 2`).")
+                 f"n = 20, 50), faults none / mild / harsh; the four evaluations' wall times add up to "
+                 f"{sum(walls) / 60:.0f} min on this 2-core machine (`python scripts/ship_policies.py evaluate`; "
+                 "`--jobs 2` spreads each over two processes).")
     readme = ROOT / "README.md"
     text = readme.read_text()
     start, end = text.index(TABLE_START) + len(TABLE_START), text.index(TABLE_END)
