@@ -141,6 +141,16 @@ def validate(models: list[str], jobs: int) -> None:
         print(f"{model}: validation mean final D_T/n: " + "; ".join(parts), flush=True)
 
 
+def _write_figures(tasks: list[str]) -> None:
+    """models/<task>.eval.png again from models/<task>.eval.json (no evaluation run)."""
+    from training.evaluate import Cell, grid_figure
+
+    for task in tasks:
+        path = ROOT / "models" / f"{task}.eval.json"
+        if path.exists() and "cells" in (data := json.loads(path.read_text())):
+            grid_figure(task, [Cell(**c) for c in data["cells"]], ROOT / "models" / f"{task}.eval.png")
+
+
 def _write_readme_table() -> None:
     """The README's shipped-policy table, from every models/<task>.eval.json."""
     import numpy as np
@@ -204,7 +214,8 @@ def _write_readme_table() -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("train", "verify", "evaluate", "validate", "table"))
+    parser.add_argument("what", choices=("train", "verify", "evaluate", "validate", "table"),
+                        help="table: the README table and the figures again from the eval JSON files")
     parser.add_argument("models", nargs="*", help="validate: model files (.pt or .onnx)")
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all four)")
     parser.add_argument("--preset", default="fast")
@@ -225,6 +236,7 @@ def main() -> int:
     elif args.what == "validate":
         validate(args.models, args.jobs)
     else:
+        _write_figures(tasks)
         _write_readme_table()
     return 0
 

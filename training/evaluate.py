@@ -579,6 +579,7 @@ def grid_figure(task: str, cells: Sequence[Cell], path: Path) -> Path:
             ax.plot(px, [paper[sizes[i]]["final_dt_per_robot"] for i in px], "k_", markersize=14, label="thesis")
         ax.set_xticks(range(len(sizes)), [str(n) for n in sizes])
         ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylim(bottom=0.0)  # D_T/n is never negative; sd bars below the mean are cut there
         ax.set_xlabel("robots")
         ax.set_title(f"faults {faults}, guard {'on' if guard else 'off'}", fontsize=10)
         ax.grid(alpha=0.3)
