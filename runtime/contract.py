@@ -66,6 +66,7 @@ __all__ = [
     "ObservationWindow",
     "build_step_features",
     "readings_from_distances",
+    "distances_from_readings",
     "quantise_distances",
     "contract_diff",
 ]
@@ -233,6 +234,19 @@ def readings_from_distances(distances_m: np.ndarray, contract: Contract = CONTRA
         reading = 1.0 - (np.maximum(quantised, contract.range_min_m) - contract.range_min_m) / span
         seen = np.isfinite(quantised) & (quantised <= contract.range_max_m + 1e-9)
     return np.where(seen, reading, 0.0).astype(np.float32)
+
+
+def distances_from_readings(readings: np.ndarray, contract: Contract = CONTRACT_V1) -> np.ndarray:
+    """The inverse of :func:`readings_from_distances`: metres from the body surface on the 1 cm
+    grid, ``inf`` for a reading of 0 (nothing seen).
+
+    Snapped back to the grid because the float32 reading does not round-trip exactly (2 cm
+    would come back as 1.99999 cm).  A reading of 1 gives ``range_min_m`` (touching).
+    """
+    r = np.asarray(readings, dtype=np.float64)
+    span = contract.range_max_m - contract.range_min_m
+    q = contract.reading_quantum_m
+    return np.where(r > 0.0, np.round((contract.range_min_m + (1.0 - r) * span) / q) * q, np.inf)
 
 
 def _wrap_pi(angle: np.ndarray) -> np.ndarray:

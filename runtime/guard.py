@@ -30,12 +30,13 @@ and in the runtime's stats and tick log.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.contract import CONTRACT_V1, Action, Contract
+from runtime.contract import CONTRACT_V1, Action, Contract, distances_from_readings
 from runtime.errors import ConfigError, UnknownNameError
 
 __all__ = [
@@ -47,7 +48,6 @@ __all__ = [
     "REASON_ISOLATED",
     "REASON_OBSTACLE",
     "REASON_NAMES",
-    "sensor_distances_m",
     "translation_blocked",
 ]
 
@@ -98,19 +98,9 @@ def parse_guard(value: str) -> GuardConfig | None:
     raise UnknownNameError(f"--guard must be one of {', '.join(GUARD_CHOICES)}; got {value!r}")
 
 
-def sensor_distances_m(readings: np.ndarray, contract: Contract = CONTRACT_V1) -> np.ndarray:
-    """Distances (m from the body surface) back from normalised readings; ``inf`` = nothing seen.
-
-    The inverse of :func:`runtime.contract.readings_from_distances`, back on its 1 cm grid
-    (the float32 reading does not round-trip exactly: 2 cm would come back as 1.99999 cm).
-    """
-    r = np.asarray(readings, dtype=np.float64)
-    span = contract.range_max_m - contract.range_min_m
-    q = contract.reading_quantum_m
-    return np.where(r > 0.0, np.round((contract.range_min_m + (1.0 - r) * span) / q) * q, np.inf)
-
-
+@functools.lru_cache(maxsize=16)
 def _cone_masks(contract: Contract) -> tuple[np.ndarray, np.ndarray]:
+    """(front, rear) sensor masks, computed once per contract (the control loop calls this every tick)."""
     angles = np.asarray(contract.sensor_angles_rad, dtype=np.float64)
     front = np.abs(angles) <= _CONE_RAD + 1e-9
     rear = np.abs(angles) >= math.pi - _CONE_RAD - 1e-9
@@ -125,7 +115,7 @@ def translation_blocked(
     ``own_readings`` [n, n_sensors] normalised readings, ``actions`` [n] action indices.
     """
     front, rear = _cone_masks(contract)
-    d = sensor_distances_m(own_readings, contract)
+    d = distances_from_readings(own_readings, contract)
     near = d < distance_m
     acts = np.asarray(actions)
     return ((acts == Action.FORWARD) & near[:, front].any(axis=1)) | ((acts == Action.BACKWARD) & near[:, rear].any(axis=1))

@@ -62,9 +62,6 @@ def _logging(verbose: bool, quiet: bool = False) -> None:
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
 
 
-_fail = fail
-
-
 # ---- swarm-sim ---------------------------------------------------------------------------------
 def _sim_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
@@ -91,7 +88,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     try:
         args = _sim_parser().parse_args(argv)
     except UsageError as exc:
-        return _fail(prog, str(exc))
+        return fail(prog, str(exc))
     _logging(args.verbose, args.quiet)
     from runtime.files import check_output_path
     from runtime.links.mavlink_codec import load_signing_key
@@ -117,7 +114,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         if tick_file is not None:
             tick_file.close()
-        return _fail(prog, str(exc))
+        return fail(prog, str(exc))
 
     def emit(entry: dict[str, Any]) -> None:
         if tick_file is not None:
@@ -152,7 +149,7 @@ def sim_main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     except SwarmError as exc:
-        return _fail(prog, str(exc), 1)
+        return fail(prog, str(exc), 1)
     finally:
         bridge.close()
         for sig, handler in previous.items():
@@ -209,7 +206,7 @@ def sil_main(argv: list[str] | None = None) -> int:
     try:
         args = _sil_parser().parse_args(argv)
     except UsageError as exc:
-        return _fail(prog, str(exc))
+        return fail(prog, str(exc))
     _logging(args.verbose, quiet=not args.verbose)
     from sim_bridge.sil import SilConfig, SilError, SilRun, format_report, run_sil
 
@@ -223,7 +220,7 @@ def sil_main(argv: list[str] | None = None) -> int:
             guard=args.guard == "on",
         )
     except SwarmError as exc:
-        return _fail(prog, str(exc))
+        return fail(prog, str(exc))
 
     stopped_by: list[int] = []
     runs: list[SilRun] = []
@@ -250,9 +247,9 @@ def sil_main(argv: list[str] | None = None) -> int:
         print(f"{prog}: interrupted; every process was stopped", file=sys.stderr)
         return _SIGNAL_EXIT.get(signum, 130)
     except SilError as exc:
-        return _fail(prog, str(exc), 1)
+        return fail(prog, str(exc), 1)
     except SwarmError as exc:
-        return _fail(prog, str(exc))
+        return fail(prog, str(exc))
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -194,3 +194,14 @@ def test_quantised_distances_read_the_same_as_raw_ones():
     # values on the grid survive a millimetre encoding exactly (what the CAN frame carries)
     finite = np.isfinite(q)
     np.testing.assert_array_equal(readings_from_distances(np.round(q[finite] * 1000) / 1000), readings_from_distances(q[finite]))
+
+
+def test_distances_from_readings_inverts_the_reading_rule_on_the_grid():
+    from runtime.contract import distances_from_readings, quantise_distances, readings_from_distances
+
+    d = np.array([0.0, 0.005, 0.01, 0.02, 0.137, 0.35, 0.5, 0.51, np.inf, np.nan])
+    back = distances_from_readings(readings_from_distances(d))
+    # touching reads as the minimum range; exactly the maximum range reads 0, i.e. nothing seen
+    expected = np.maximum(quantise_distances(d), CONTRACT_V1.range_min_m)
+    expected[6] = np.inf
+    np.testing.assert_array_equal(back, expected)
