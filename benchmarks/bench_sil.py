@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.contract import CONTRACT_V1  # noqa: E402
 from runtime.errors import SwarmError  # noqa: E402
-from sim_bridge.sil import SilConfig, free_port_base, run_sil  # noqa: E402
+from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil  # noqa: E402
 
 
 def _model(folder: Path) -> Path:

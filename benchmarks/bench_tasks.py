@@ -1,4 +1,4 @@
-"""Speed and scale of the task discrepancies (sim_bridge.tasks).
+"""Speed and scale of the task discrepancies (sim_bridge.world.tasks).
 
 Speed: for every registered task and robot count, the median wall time of one
 ``total(positions)`` (what the environment pays for D_T each step) and of one
@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 from _common import pin_to_one_core  # noqa: E402
 
 from runtime.contract import CONTRACT_V1  # noqa: E402
-from sim_bridge.tasks import TaskSpec, get_task, task_names  # noqa: E402
+from sim_bridge.world.tasks import TaskSpec, get_task, task_names  # noqa: E402
 
 BODY_DIAMETER_M = CONTRACT_V1.body_diameter_m
 STEP_MOVE_M = CONTRACT_V1.action_table[1][0] * CONTRACT_V1.tau_s  # one forward tick

@@ -25,8 +25,8 @@ import time
 import numpy as np
 import torch
 
-from sim_bridge.env import EnvConfig, SwarmEnv
-from sim_bridge.rewards import thesis_reward
+from sim_bridge.world.env import EnvConfig, SwarmEnv
+from sim_bridge.world.rewards import thesis_reward
 from training.algorithm import DoubleDQN, DQNConfig
 from training.config import load_preset
 from training.exploration import boltzmann_action

@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 from _common import pin_to_one_core  # noqa: E402
 
 from runtime.contract import CONTRACT_V1  # noqa: E402
-from sim_bridge.twin import Twin, TwinConfig  # noqa: E402
+from sim_bridge.world.twin import Twin, TwinConfig  # noqa: E402
 
 
 def bench(n_robots: int, steps: int, warmup: int, seed: int) -> dict[str, float]:

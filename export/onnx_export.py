@@ -152,8 +152,8 @@ def _check_dynamic_batch(proto) -> None:
 
 def rollout_windows(model: LoadedModel, n_windows: int, *, seed: int = 0) -> np.ndarray:
     """Windows the policy really sees: greedy rollouts in the twin at several swarm sizes."""
-    from sim_bridge.env import EnvConfig, SwarmEnv
-    from sim_bridge.tasks import get_task
+    from sim_bridge.world.env import EnvConfig, SwarmEnv
+    from sim_bridge.world.tasks import get_task
 
     task = get_task(model.task)
     sizes = [n for n in range(3, 10) if task.robot_count_problem(n) is None]

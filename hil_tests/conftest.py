@@ -37,7 +37,7 @@ from pathlib import Path
 import pytest
 
 from runtime.contract import CONTRACT_V1
-from sim_bridge.sil import free_port_base
+from sim_bridge.sil.launcher import free_port_base
 
 SESSION_TAG_ENV = "SWARM_HIL_SESSION"
 #: seed of the test policy whose greedy actions vary with its inputs (equivalence, faults)
@@ -279,7 +279,7 @@ def firmware(rig: Rig, processes: Processes, used: Used, tmp_path: Path, *, sign
         yield Firmware(rig, rig.robot_ids, {k: rig.firmware_address(k) for k in rig.robot_ids},
                        signing_key_file=rig.signing_key_file)
         return
-    from sim_bridge.bridge import link_plan
+    from sim_bridge.sil.bridge import link_plan
 
     base = free_port_base(n_robots)
     used.ports += [base + k for k in range(1, n_robots + 1)]
@@ -289,7 +289,7 @@ def firmware(rig: Rig, processes: Processes, used: Used, tmp_path: Path, *, sign
         key_file.write_bytes(os.urandom(32))
     summary = tmp_path / "bridge.json"
     ticks = tmp_path / "bridge-ticks.jsonl"
-    argv = [sys.executable, "-m", "sim_bridge.cli", "--task", "dispersion", "--robots", str(n_robots),
+    argv = [sys.executable, "-m", "sim_bridge.sil.cli", "--task", "dispersion", "--robots", str(n_robots),
             "--link", "mavlink", "--port-base", str(base), "--realtime", "--steps", str(steps), "--no-settle-stop",
             "--join-timeout-s", "0", "--json", str(summary), "--tick-log", str(ticks), "--quiet"]
     if key_file is not None:

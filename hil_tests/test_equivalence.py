@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 from runtime.guard import GuardConfig
 from training.evaluate import EvalConfig, run_test
 

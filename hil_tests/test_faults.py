@@ -11,7 +11,7 @@ import pytest
 from runtime.contract import CONTRACT_V1
 from hil_tests.conftest import read_jsonl
 from runtime.policy import OnnxPolicy
-from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 from runtime.guard import GuardConfig
 from training.evaluate import EvalConfig, run_test
 

@@ -16,7 +16,7 @@ import pytest
 from hil_tests.conftest import read_jsonl
 from runtime.guard import GuardConfig
 from runtime.policy import OnnxPolicy
-from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 from training.evaluate import EvalConfig, run_test
 
 pytestmark = [pytest.mark.twin, pytest.mark.slow]

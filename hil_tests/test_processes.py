@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 
 from hil_tests.conftest import read_jsonl, tagged_processes
-from sim_bridge.sil import free_port_base
+from sim_bridge.sil.launcher import free_port_base
 
 pytestmark = pytest.mark.twin
 
-SIL = [sys.executable, "-c", "from sim_bridge.cli import sil_main; raise SystemExit(sil_main())"]
+SIL = [sys.executable, "-c", "from sim_bridge.sil.cli import sil_main; raise SystemExit(sil_main())"]
 
 
 def _sil(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
@@ -96,7 +96,7 @@ def test_ctrl_c_stops_every_process_and_frees_every_port(varied_model, used, tmp
     proc, logs, _ = _start_sil(tmp_path, used, varied_model)
     try:
         _wait_ticking(proc, logs)
-        assert len(_children("-m runtime.cli")) == 3 and len(_children("-m sim_bridge.cli")) == 1
+        assert len(_children("-m runtime.cli")) == 3 and len(_children("-m sim_bridge.sil.cli")) == 1
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: its children run in their own groups
         assert proc.wait(30) == 130
     finally:
@@ -113,7 +113,7 @@ def test_a_crashed_bridge_ends_the_run_with_an_error_and_stops_every_runtime(var
     proc, logs, _ = _start_sil(tmp_path, used, varied_model)
     try:
         _wait_ticking(proc, logs)
-        (bridge,) = _children("-m sim_bridge.cli")
+        (bridge,) = _children("-m sim_bridge.sil.cli")
         os.kill(bridge, signal.SIGKILL)
         assert proc.wait(30) == 1
     finally:
@@ -143,7 +143,7 @@ def test_a_crashed_runtime_is_reported_and_fails_the_run(varied_model, used, tmp
 def test_swarm_sil_killed_outright_takes_every_child_with_it(varied_model, used, tmp_path):
     proc, logs, _ = _start_sil(tmp_path, used, varied_model)
     _wait_ticking(proc, logs)
-    children = _children("-m runtime.cli") + _children("-m sim_bridge.cli")
+    children = _children("-m runtime.cli") + _children("-m sim_bridge.sil.cli")
     assert len(children) == 4
     proc.kill()  # SIGKILL: no handler, no atexit; the kernel's parent-death signal must do it
     proc.wait()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from hil_tests.conftest import read_jsonl
-from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 
 pytestmark = [pytest.mark.twin, pytest.mark.slow]
 

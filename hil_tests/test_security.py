@@ -60,7 +60,7 @@ def test_a_signed_swarm_runs_every_tick_and_still_equals_the_in_process_run(vari
     import numpy as np
 
     from runtime.policy import OnnxPolicy
-    from sim_bridge.sil import SilConfig, free_port_base, run_sil
+    from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
     from runtime.guard import GuardConfig
     from training.evaluate import EvalConfig, run_test
 

@@ -12,7 +12,7 @@ import math
 import pytest
 
 from runtime.policy import OnnxPolicy, shipped_tasks
-from sim_bridge.sil import SilConfig, free_port_base, run_sil
+from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 from runtime.guard import GuardConfig
 from training.evaluate import EvalConfig, run_test
 

@@ -19,22 +19,19 @@ from runtime.cli_args import OneLineParser, UsageError, fail
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
+from runtime.protocol import CAN_UDP_GROUP, LINK_KINDS, SIL_HOST, SIL_PORT_BASE, sil_firmware_address
 from runtime.rules import rule_names
 
-__all__ = ["main", "default_firmware_address", "DEFAULT_PORT_BASE", "SIL_CAN_GROUP"]
+__all__ = ["main"]
 
 log = logging.getLogger("runtime.cli")
 
 PROG = "swarm-runtime"
-#: default firmware-link port = base + robot id (the SIL bridge listens there)
-DEFAULT_PORT_BASE = {"mavlink": 14600, "can": 43200}
-#: the SIL bridge's CAN group (python-can's IPv4 default); each robot its own port = its own bus
-SIL_CAN_GROUP = "239.74.163.2"
 
 EPILOG = f"""\
 link addresses (--firmware-link, --neighbour-link):
   mavlink:udpout:<host>:<port>     MAVLink 2, send to host:port, replies on the same socket
-                                   e.g. mavlink:udpout:127.0.0.1:14603 (the default for robot 3)
+                                   e.g. mavlink:udpout:{SIL_HOST}:{SIL_PORT_BASE['mavlink'] + 3} (the default for robot 3)
   mavlink:udpin:<host>:<port>      MAVLink 2, listen on a port; replies go to the peer heard
                                    e.g. mavlink:udpin:0.0.0.0:14553
   mavlink:udpbcast:<bcast>:<port>  MAVLink 2, UDP broadcast on a subnet
@@ -45,13 +42,13 @@ link addresses (--firmware-link, --neighbour-link):
                                    e.g. mavlink:serial:/dev/ttyAMA0:115200
   can:socketcan:<ifname>           CAN on a SocketCAN interface, e.g. can:socketcan:can0
   can:udp_multicast:<group>:<port> CAN frames over UDP multicast between processes/hosts
-                                   e.g. can:udp_multicast:{SIL_CAN_GROUP}:43203 (the default for robot 3 with --link can)
+                                   e.g. can:udp_multicast:{CAN_UDP_GROUP}:{SIL_PORT_BASE['can'] + 3} (the default for robot 3 with --link can)
   can:virtual:<channel>            python-can virtual bus (one process only; tests)
                                    e.g. can:virtual:swarm
 
 defaults: without --firmware-link the runtime connects to a local SIL bridge:
-  --link mavlink: mavlink:udpout:127.0.0.1:<port-base + robot id>   (port base {DEFAULT_PORT_BASE['mavlink']})
-  --link can:     can:udp_multicast:{SIL_CAN_GROUP}:<port-base + robot id>   (port base {DEFAULT_PORT_BASE['can']})
+  --link mavlink: mavlink:udpout:{SIL_HOST}:<port-base + robot id>   (port base {SIL_PORT_BASE['mavlink']})
+  --link can:     can:udp_multicast:{CAN_UDP_GROUP}:<port-base + robot id>   (port base {SIL_PORT_BASE['can']})
   without --neighbour-link, NeighbourStates go over the firmware link and the bridge relays them.
 
 examples:
@@ -79,10 +76,10 @@ def _parser() -> argparse.ArgumentParser:
                        help="an ONNX policy written by swarm-export, or a rule policy: " + ", ".join(rule_names()))
     p.add_argument("--firmware-link", metavar="ADDR", help="link to this robot's firmware (or the SIL bridge); see below")
     p.add_argument("--neighbour-link", metavar="ADDR", help="link to the other robots (default: through the firmware link)")
-    p.add_argument("--link", choices=sorted(DEFAULT_PORT_BASE), default=None,
+    p.add_argument("--link", choices=LINK_KINDS, default=None,
                    help="transport of the default firmware link (default mavlink)")
     p.add_argument("--port-base", type=int, metavar="N", default=None,
-                   help="default firmware link port = N + robot id (mavlink 14600, can 43200)")
+                   help="default firmware link port = N + robot id (mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--signing-key", type=Path, metavar="FILE",
                    help="MAVLink 2 signing key (32 raw bytes or 64 hex digits): sign every frame, refuse unsigned/forged ones")
     p.add_argument("--lockstep", action="store_true", help="act on the bridge's round marker instead of a real-time timer (SIL)")
@@ -102,17 +99,6 @@ def _fail(message: str) -> int:
     return fail(PROG, message)
 
 
-def default_firmware_address(link: str, robot_id: int, port_base: int | None = None) -> str:
-    """The address of the local SIL bridge's port for ``robot_id`` (see ``docs/protocol.md``)."""
-    base = DEFAULT_PORT_BASE[link] if port_base is None else port_base
-    port = base + robot_id
-    if not 1 <= base or port > 65535:
-        raise ConfigError(f"--port-base {base} + robot id {robot_id} = port {port}; ports are 1..65535")
-    if link == "mavlink":
-        return f"mavlink:udpout:127.0.0.1:{port}"
-    return f"can:udp_multicast:{SIL_CAN_GROUP}:{port}"
-
-
 def _scheme(address: str) -> str:
     return address.partition(":")[0]
 
@@ -127,7 +113,7 @@ def _resolve_links(args: argparse.Namespace) -> tuple[str, str | None]:
             raise ConfigError(f"--link {args.link} contradicts --firmware-link {args.firmware_link}")
         firmware = args.firmware_link
     else:
-        firmware = default_firmware_address(args.link or "mavlink", args.robot_id, args.port_base)
+        firmware = sil_firmware_address(args.link or "mavlink", args.robot_id, "runtime", port_base=args.port_base)
     neighbour = args.neighbour_link
     if args.signing_key is not None:
         for address in (firmware, neighbour):

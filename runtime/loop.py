@@ -24,7 +24,7 @@ Neighbour states, both modes: the runtime keeps the newest state heard from each
 (by ``time_s``, then ``seq``) and hands all of them, with their ages, to the contract's
 feature function, which drops the stale ones (older than ``max_message_age_s``).  A lost
 message therefore leaves the previous state in use, one tick older; the training
-environment (:class:`sim_bridge.env.SwarmEnv`) applies the same rule, so lockstep SIL under
+environment (:class:`sim_bridge.world.env.SwarmEnv`) applies the same rule, so lockstep SIL under
 message loss equals the in-process run too.
 
 Failsafes.  Real-time: no SensorFrame for more than 2 tau (also right after start) ->
@@ -79,6 +79,7 @@ from runtime.contract import CONTRACT_V1, Action, Contract, ObservationWindow, b
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import REASON_NAMES, REASON_NONE, GuardConfig, SafetyGuard
 from runtime.links.base import Link, LinkClosedError, LinkError
+from runtime.protocol import FAILSAFE_TAU, HEARTBEAT_PERIOD_S
 from runtime.messages import (
     MAX_ROBOT_ID,
     Heartbeat,
@@ -95,14 +96,8 @@ __all__ = [
     "RobotRuntime",
     "RuntimeStats",
     "Policy",
-    "FAILSAFE_TAU",
-    "FIRMWARE_TIMEOUT_S",
 ]
 
-#: The runtime sends stop when no SensorFrame arrived for more than this many ticks.
-FAILSAFE_TAU = 2.0
-#: The firmware stops its wheels when no WheelCommand arrived for this long (protocol; not enforced here).
-FIRMWARE_TIMEOUT_S = 0.5
 #: How long a receive thread waits in one ``recv`` (bounds how late it notices a stop).
 _RECV_SLICE_S = 0.25
 #: Neighbour states older than this are forgotten (the contract drops them long before).
@@ -129,7 +124,7 @@ class RuntimeConfig:
     robot_id: int
     lockstep: bool = False
     lockstep_timeout_s: float = 1.0
-    heartbeat_period_s: float = 1.0
+    heartbeat_period_s: float = HEARTBEAT_PERIOD_S
     max_ticks: int | None = None
     contract: Contract = CONTRACT_V1
     guard: GuardConfig | None = field(default_factory=GuardConfig)

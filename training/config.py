@@ -215,7 +215,7 @@ def preset_names() -> tuple[str, ...]:
 
 def load_preset(preset: str, task: str, *, seed: int | None = None) -> TrainConfig:
     """The committed preset for a task, e.g. ``load_preset("fast", "dispersion")``."""
-    from sim_bridge.tasks import task_names
+    from sim_bridge.world.tasks import task_names
 
     if preset not in preset_names():
         raise UnknownNameError(f"unknown preset {preset!r}; valid presets: {', '.join(preset_names())}")

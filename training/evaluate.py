@@ -6,7 +6,7 @@ For each swarm size n, ``tests`` episodes from random starts (max pairwise dista
 
 Settled (our definition; the thesis says "all the agents stop moving around and
 settle down at a particular position") and collisions (contact onsets) are defined once
-in :mod:`sim_bridge.episode`, shared with the SIL bridge: no robot's centre moved more
+in :mod:`sim_bridge.world.episode`, shared with the SIL bridge: no robot's centre moved more
 than 1 cm over 10 ticks (2 s), rotating on the spot counts as settled, *steps to end* is
 the tick at which the swarm last moved (``max_steps`` if it never settled).  Evaluation
 never ends an episode on a collision (training does).
@@ -41,10 +41,10 @@ from runtime.cli_args import parse_int_list
 from runtime.errors import ConfigError
 from runtime.files import atomic_write_text
 from runtime.guard import GuardConfig, SafetyGuard
-from sim_bridge.env import SwarmEnv, evaluation_seed
-from sim_bridge.faults import load_fault_profile
-from sim_bridge.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
-from sim_bridge.tasks import get_task
+from sim_bridge.world.env import SwarmEnv, evaluation_seed
+from sim_bridge.world.faults import load_fault_profile
+from sim_bridge.world.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
+from sim_bridge.world.tasks import get_task
 
 __all__ = ["EvalConfig", "EvalRow", "TestResult", "evaluate", "paper_rows", "format_table", "QPolicy", "PAPER_RESULTS"]
 

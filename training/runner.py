@@ -58,10 +58,10 @@ import torch
 from runtime.contract import CONTRACT_V1, Contract, contract_diff
 from runtime.errors import ConfigError
 from runtime.files import atomic_output, atomic_write_text
-from sim_bridge.env import EnvConfig, SwarmEnv
-from sim_bridge.rewards import RewardConfig, thesis_reward
-from sim_bridge.tasks import TaskSpec, get_task
-from sim_bridge.twin import TwinConfig
+from sim_bridge.world.env import EnvConfig, SwarmEnv
+from sim_bridge.world.rewards import RewardConfig, thesis_reward
+from sim_bridge.world.tasks import TaskSpec, get_task
+from sim_bridge.world.twin import TwinConfig
 from training.algorithm import DoubleDQN
 from training.config import TrainConfig, check_known_keys, config_from_mapping, config_to_dict
 from training.provenance import source_commit

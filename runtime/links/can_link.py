@@ -49,15 +49,13 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, check_known_keys
 from runtime.links import can_codec as codec
 from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
+from runtime.protocol import CAN_UDP_GROUP, CAN_UDP_PORT
 from runtime.messages import MAX_ROBOT_ID, Heartbeat, NeighbourState, Record, SensorFrame, WheelCommand
 
-__all__ = ["CanLink", "CanLinkOptions", "CanAddress", "parse_can_address", "DEFAULT_UDP_GROUP", "DEFAULT_UDP_PORT"]
+__all__ = ["CanLink", "CanLinkOptions", "CanAddress", "parse_can_address", ]
 
 log = logging.getLogger(__name__)
 
-#: python-can's IPv4 default group and its default port.
-DEFAULT_UDP_GROUP = "239.74.163.2"
-DEFAULT_UDP_PORT = 43113
 
 _BUSY_ERRNOS = frozenset({errno.ENOBUFS, errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR})
 #: Frames read past a recv deadline before giving up (> 8 classic transfers).
@@ -154,7 +152,7 @@ def parse_can_address(address: str) -> CanAddress:
 
 
 def _parse_udp(address: str, rest: str) -> CanAddress:
-    group, port_text = DEFAULT_UDP_GROUP, ""
+    group, port_text = CAN_UDP_GROUP, ""
     if rest.startswith("["):
         inner, sep, tail = rest[1:].partition("]")
         if not sep or (tail and not tail.startswith(":")):
@@ -164,7 +162,7 @@ def _parse_udp(address: str, rest: str) -> CanAddress:
         group, port_text = rest.split(":")
     elif rest:
         group = rest  # a bare IPv6 group (several colons) or an IPv4 group
-    port = DEFAULT_UDP_PORT
+    port = CAN_UDP_PORT
     if port_text:
         if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
             raise LinkError(f"{address}: UDP port must be 1..65535; got {port_text!r}")

@@ -18,6 +18,7 @@ import can
 from runtime.links import Link, open_link
 from runtime.links import can_codec as codec
 from runtime.messages import SensorFrame
+from runtime.protocol import CAN_UDP_GROUP
 from tests.runtime.link_pairs import LinkPair
 
 ROBOT = 3
@@ -93,7 +94,7 @@ def _virtual(fd: bool) -> Callable[[], CanLinkPair]:
 
 
 def _udp_multicast() -> CanLinkPair:
-    return make_pair(f"can:udp_multicast:239.74.163.2:{free_udp_port()}", False)
+    return make_pair(f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port()}", False)
 
 
 PAIRS: dict[str, Callable[[], LinkPair]] = {

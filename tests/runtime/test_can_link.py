@@ -14,7 +14,8 @@ import pytest
 from runtime.errors import ConfigError
 from runtime.links import LinkClosedError, LinkError, open_link
 from runtime.links import can_codec as codec
-from runtime.links.can_link import DEFAULT_UDP_GROUP, DEFAULT_UDP_PORT, CanLink, parse_can_address
+from runtime.links.can_link import CanLink, parse_can_address
+from runtime.protocol import CAN_UDP_GROUP, CAN_UDP_PORT
 from runtime.messages import Heartbeat, NeighbourState, Role, SensorFrame, WheelCommand
 from tests.runtime.link_pairs_can import free_udp_port
 
@@ -43,7 +44,7 @@ def links():
 def test_addresses_map_to_python_can_interfaces() -> None:
     assert parse_can_address("can:virtual:swarm").channel == "swarm"
     udp = parse_can_address("can:udp_multicast")
-    assert (udp.interface, udp.channel, udp.kwargs["port"]) == ("udp_multicast", DEFAULT_UDP_GROUP, DEFAULT_UDP_PORT)
+    assert (udp.interface, udp.channel, udp.kwargs["port"]) == ("udp_multicast", CAN_UDP_GROUP, CAN_UDP_PORT)
     assert parse_can_address("can:udp_multicast:239.0.0.1:5000").kwargs["port"] == 5000
     v6 = parse_can_address("can:udp_multicast:[ff15::1]:5001")
     assert (v6.channel, v6.kwargs["port"]) == ("ff15::1", 5001)
@@ -97,7 +98,7 @@ def test_firmware_rejects_wheel_commands_from_another_robots_runtime(links) -> N
 
 
 def test_a_runtime_ignores_other_robots_firmware_and_its_own_echo(links) -> None:
-    address = f"can:udp_multicast:{DEFAULT_UDP_GROUP}:{free_udp_port()}"  # multicast loops frames back
+    address = f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port()}"  # multicast loops frames back
     runtime = links(address, robot_id=3, role="runtime")
     other_firmware = links(address, robot_id=5, role="firmware")
     other_firmware.send(SensorFrame(5, 1, 0.5, (0.1,) * 8, (0.0, 0.0, 0.0)))
@@ -161,11 +162,11 @@ def test_an_interface_that_went_down_raises_link_error(links) -> None:
 # ---- receive robustness -----------------------------------------------------------------------
 def test_stray_datagrams_on_the_multicast_port_are_counted_and_reception_goes_on(links) -> None:
     port = free_udp_port()
-    address = f"can:udp_multicast:{DEFAULT_UDP_GROUP}:{port}"
+    address = f"can:udp_multicast:{CAN_UDP_GROUP}:{port}"
     runtime = links(address, robot_id=3, role="runtime")
     firmware = links(address, robot_id=3, role="firmware")
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stray:
-        stray.sendto(b"\x00not msgpack\xff", (DEFAULT_UDP_GROUP, port))
+        stray.sendto(b"\x00not msgpack\xff", (CAN_UDP_GROUP, port))
     time.sleep(0.05)
     firmware.send(SENSOR)
     assert runtime.recv(1.0) == runtime.quantise(SENSOR)

@@ -15,7 +15,8 @@ import numpy as np
 import onnx
 import pytest
 
-from runtime.cli import default_firmware_address, main
+from runtime.cli import main
+from runtime.protocol import sil_firmware_address
 from runtime.contract import CONTRACT_V1
 from runtime.links import open_link
 from runtime.messages import Heartbeat, Role, SensorFrame, WheelCommand
@@ -45,9 +46,9 @@ def foreign_contract_model(policy_model, tmp_path) -> Path:
 
 
 def test_default_links_point_at_the_local_sil_bridge():
-    assert default_firmware_address("mavlink", 3) == "mavlink:udpout:127.0.0.1:14603"
-    assert default_firmware_address("can", 250) == "can:udp_multicast:239.74.163.2:43450"
-    assert default_firmware_address("mavlink", 7, port_base=20000) == "mavlink:udpout:127.0.0.1:20007"
+    assert sil_firmware_address("mavlink", 3, "runtime") == "mavlink:udpout:127.0.0.1:14603"
+    assert sil_firmware_address("can", 250, "runtime") == "can:udp_multicast:239.74.163.2:43450"
+    assert sil_firmware_address("mavlink", 7, "runtime", port_base=20000) == "mavlink:udpout:127.0.0.1:20007"
 
 
 def test_help_explains_every_address_form_with_an_example(capsys):

@@ -20,10 +20,10 @@ from runtime.contract import CONTRACT_V1, readings_from_distances
 from runtime.errors import ConfigError
 from runtime.links import LinkError, open_link
 from runtime.messages import RobotStatus, WheelCommand
-from sim_bridge.bridge import Bridge, BridgeConfig, EpisodeMonitor, link_plan, write_summary
-from sim_bridge.env import EnvConfig, SwarmEnv
-from sim_bridge.faults import FaultProfile
-from sim_bridge.sil import free_port_base
+from sim_bridge.sil.bridge import Bridge, BridgeConfig, EpisodeMonitor, link_plan, write_summary
+from sim_bridge.world.env import EnvConfig, SwarmEnv
+from sim_bridge.world.faults import FaultProfile
+from sim_bridge.sil.launcher import free_port_base
 from tests.sim_bridge.scripted_runtime import LinearPolicy, ScriptedRuntime
 
 KEY = bytes(range(32))
@@ -115,12 +115,12 @@ def test_sensing_holds_the_inputs_the_observation_was_built_from():
 
 # ---- configuration -------------------------------------------------------------------------------
 def test_link_plan_agrees_with_the_runtime_defaults():
-    from runtime.cli import default_firmware_address
+    from runtime.protocol import sil_firmware_address  # what swarm-runtime uses without --firmware-link
 
     for link in ("mavlink", "can"):
         plan = link_plan(link)
         for robot_id in (1, 7, 50):
-            assert plan.runtime_address(robot_id) == default_firmware_address(link, robot_id)
+            assert plan.runtime_address(robot_id) == sil_firmware_address(link, robot_id, "runtime")
     assert link_plan("mavlink").bridge_address(3) == "mavlink:udpin:127.0.0.1:14603"
     assert link_plan("can:socketcan:vcan{id}").bridge_address(4) == "can:socketcan:vcan4"
 

@@ -7,9 +7,9 @@ import pytest
 
 from runtime.contract import CONTRACT_V1, Action, build_step_features, readings_from_distances
 from runtime.errors import ConfigError, UnknownNameError
-from sim_bridge.env import EnvConfig, SwarmEnv
-from sim_bridge.faults import FaultProfile
-from sim_bridge.rewards import RewardConfig, thesis_reward
+from sim_bridge.world.env import EnvConfig, SwarmEnv
+from sim_bridge.world.faults import FaultProfile
+from sim_bridge.world.rewards import RewardConfig, thesis_reward
 
 SL = CONTRACT_V1.feature_slices()
 
@@ -202,7 +202,7 @@ def test_thesis_reward_signs_and_penalties():
 def test_pettingzoo_parallel_api():
     from pettingzoo.test import parallel_api_test
 
-    from sim_bridge.pettingzoo_env import parallel_env
+    from sim_bridge.world.pettingzoo_env import parallel_env
 
     env = parallel_env("dispersion", n_robots=4, max_steps=30, end_on_collision=False)
     parallel_api_test(env, num_cycles=40)
@@ -210,7 +210,7 @@ def test_pettingzoo_parallel_api():
 
 
 def test_pettingzoo_seeded_reset_is_deterministic():
-    from sim_bridge.pettingzoo_env import parallel_env
+    from sim_bridge.world.pettingzoo_env import parallel_env
 
     env = parallel_env("aggregation", n_robots=3, max_steps=20)
     a, _ = env.reset(seed=4)

@@ -1,4 +1,4 @@
-"""Behaviour of the sensor/communication fault models (sim_bridge.faults)."""
+"""Behaviour of the sensor/communication fault models (sim_bridge.world.faults)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import pytest
 
 from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError, ContractError, SimulationError, UnknownNameError
-from sim_bridge.faults import (
+from sim_bridge.world.faults import (
     FaultModel,
     FaultProfile,
     fault_profile_names,
@@ -60,7 +60,7 @@ def test_every_preset_loads_under_its_name_and_sets_every_key(name):
     profile = load_fault_profile(name)
     assert profile.name == name
     # A preset that omitted a key would silently inherit a default: make them explicit.
-    text = importlib.resources.files("sim_bridge").joinpath("fault_profiles", f"{name}.toml").read_text(
+    text = importlib.resources.files("sim_bridge.world").joinpath("fault_profiles", f"{name}.toml").read_text(
         encoding="utf-8"
     )
     assert set(tomllib.loads(text)) == set(FaultProfile.valid_keys()) - {"name"}
@@ -569,5 +569,5 @@ def test_episode_summary_is_json():
 
 
 def test_importing_the_fault_models_does_not_import_pybullet():
-    code = "import sys, sim_bridge.faults; sys.exit('pybullet' in sys.modules)"
+    code = "import sys, sim_bridge.world.faults; sys.exit('pybullet' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

@@ -1,4 +1,4 @@
-"""Behaviour of the task discrepancies and the task registry (sim_bridge.tasks)."""
+"""Behaviour of the task discrepancies and the task registry (sim_bridge.world.tasks)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 
 from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError, UnknownNameError
-from sim_bridge.tasks import (
+from sim_bridge.world.tasks import (
     AggregationParams,
     SquareLatticeParams,
     TaskSpec,

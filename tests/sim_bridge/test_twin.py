@@ -1,4 +1,4 @@
-"""Behaviour of the PyBullet twin (sim_bridge.twin): sensing, kinematics, collisions, starts."""
+"""Behaviour of the PyBullet twin (sim_bridge.world.twin): sensing, kinematics, collisions, starts."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 from runtime.contract import CONTRACT_V1, Action, readings_from_distances
 from runtime.errors import ConfigError, SimulationError
-from sim_bridge.twin import StepResult, Twin, TwinConfig, TwinInputError
+from sim_bridge.world.twin import StepResult, Twin, TwinConfig, TwinInputError
 
 D = CONTRACT_V1.body_diameter_m
 R = D / 2.0

@@ -30,7 +30,7 @@ from training.config import (
 )
 from training.algorithm import DQNConfig
 from training.runner import METRIC_FIELDS, Trainer, reward_task
-from sim_bridge.tasks import get_task
+from sim_bridge.world.tasks import get_task
 
 TASK_SIZES = {"dispersion": (2, 3), "square_lattice": (4, 6), "aggregation": (2, 3), "chain": (3, 4)}
 

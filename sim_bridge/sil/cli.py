@@ -20,10 +20,11 @@ from typing import Any
 from runtime.cli_args import OneLineParser, UsageError, fail
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import GUARD_CHOICES
+from runtime.protocol import SIL_PORT_BASE
 
 __all__ = ["sim_main", "sil_main"]
 
-log = logging.getLogger("sim_bridge.cli")
+log = logging.getLogger("sim_bridge.sil.cli")
 
 _SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
@@ -42,7 +43,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
                         "template with {id}, e.g. can:socketcan:vcan{id}")
     p.add_argument("--port-base", type=int, default=None, metavar="P",
-                   help="robot k's firmware link uses port P + k (default: mavlink 14600, can 43200)")
+                   help="robot k's firmware link uses port P + k (default: mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
     p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
     p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
@@ -92,7 +93,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     _logging(args.verbose, args.quiet)
     from runtime.files import check_output_path
     from runtime.links.mavlink_codec import load_signing_key
-    from sim_bridge.bridge import Bridge, BridgeConfig, TickReport, write_summary
+    from sim_bridge.sil.bridge import Bridge, BridgeConfig, TickReport, write_summary
 
     tick_file = None
     try:
@@ -172,7 +173,7 @@ def _sil_parser() -> argparse.ArgumentParser:
                    help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
                         "template with {id}, e.g. can:socketcan:vcan{id}")
     p.add_argument("--port-base", type=int, default=None, metavar="P",
-                   help="robot k's firmware link uses port P + k (default: mavlink 14600, can 43200)")
+                   help="robot k's firmware link uses port P + k (default: mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
     p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
     p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
@@ -208,7 +209,7 @@ def sil_main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         return fail(prog, str(exc))
     _logging(args.verbose, quiet=not args.verbose)
-    from sim_bridge.sil import SilConfig, SilError, SilRun, format_report, run_sil
+    from sim_bridge.sil.launcher import SilConfig, SilError, SilRun, format_report, run_sil
 
     try:
         config = SilConfig(
@@ -261,5 +262,5 @@ def sil_main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":  # ``python -m sim_bridge.cli`` is swarm-sim (what swarm-sil starts)
+if __name__ == "__main__":  # ``python -m sim_bridge.sil.cli`` is swarm-sim (what swarm-sil starts)
     raise SystemExit(sim_main())

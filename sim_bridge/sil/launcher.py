@@ -1,6 +1,6 @@
 """``swarm-sil``: the whole swarm on one machine, as real processes over real sockets.
 
-:class:`SilRun` starts the bridge (``python -m sim_bridge.cli`` = ``swarm-sim``) and one
+:class:`SilRun` starts the bridge (``python -m sim_bridge.sil.cli`` = ``swarm-sim``) and one
 ``swarm-runtime`` process per robot (``python -m runtime.cli``), each robot's runtime on
 its own firmware link (MAVLink UDP or a CAN bus of its own), runs one episode, stops
 everything and reads the results back: the bridge's JSON summary (D_T, collisions,
@@ -58,8 +58,8 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_output, atomic_write_text, check_output_path
 from runtime.links import LinkError, open_link
-from sim_bridge.bridge import BridgeConfig, LinkPlan
-from sim_bridge.faults import load_fault_profile
+from sim_bridge.sil.bridge import BridgeConfig, LinkPlan
+from sim_bridge.world.faults import load_fault_profile
 
 __all__ = [
     "SilConfig",
@@ -605,7 +605,7 @@ class SilRun:
         cfg = self.config
         b = checked.bridge
         argv = [
-            sys.executable, "-m", "sim_bridge.cli",
+            sys.executable, "-m", "sim_bridge.sil.cli",
             "--task", cfg.task, "--robots", str(cfg.n_robots), "--link", cfg.link,
             "--faults", str(cfg.faults), "--seed", str(cfg.seed), "--steps", str(cfg.steps),
             "--lockstep" if cfg.lockstep else "--realtime",
@@ -869,7 +869,7 @@ def run_sil(
         if figure_path is not None and report.summary.get("trajectory"):
             report.figure = str(trajectory_figure(report.summary, figure_path))
         if json_path is not None:
-            from sim_bridge.bridge import _jsonable
+            from sim_bridge.sil.bridge import _jsonable
 
             atomic_write_text(json_path, json.dumps(_jsonable(report.to_dict()), indent=1))
         return report

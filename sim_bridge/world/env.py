@@ -13,7 +13,7 @@ collision happened; *truncated* at the step limit.  ``info["end_reason"]`` names
 which (``"completed"``, ``"diverged"``, ``"collision"``, ``"step_limit"`` or ``None``).
 
 Per-agent rewards are not computed here (training does it with
-:func:`sim_bridge.rewards.thesis_reward`); ``info`` carries everything they need:
+:func:`sim_bridge.world.rewards.thesis_reward`); ``info`` carries everything they need:
 ``discrepancy`` D_i(t), ``discrepancy_prev`` D_i(t-1), ``discrepancy_only_moved``
 D_i(t-1, t), ``moved`` (commanded a motion), ``collided``.
 
@@ -43,9 +43,9 @@ from runtime.contract import (
     readings_from_distances,
 )
 from runtime.errors import ConfigError
-from sim_bridge.faults import FaultModel, FaultProfile, load_fault_profile
-from sim_bridge.tasks import TaskSpec, get_task
-from sim_bridge.twin import StepResult, Twin, TwinConfig
+from sim_bridge.world.faults import FaultModel, FaultProfile, load_fault_profile
+from sim_bridge.world.tasks import TaskSpec, get_task
+from sim_bridge.world.twin import StepResult, Twin, TwinConfig
 
 __all__ = ["EnvConfig", "SwarmEnv", "TickSensing", "END_REASONS", "evaluation_seed"]
 

@@ -1,6 +1,6 @@
 """The SIL bridge: the firmware of every twin robot, and the radio between them.
 
-The bridge owns a :class:`~sim_bridge.env.SwarmEnv` (twin + task + fault profile +
+The bridge owns a :class:`~sim_bridge.world.env.SwarmEnv` (twin + task + fault profile +
 contract) and, for each robot id ``k`` (twin robot ``k - 1``), speaks the firmware side of
 that robot's link: it sends a :class:`~runtime.messages.SensorFrame` every tick with the
 readings and pose the environment observed (:attr:`SwarmEnv.sensing`: faulted, on the
@@ -38,7 +38,7 @@ overran the period are counted (``overruns``).
 Episode end and figures follow the evaluation protocol (``training/evaluate.py``):
 ``max_steps`` ticks, or *settled* (no robot centre moved more than ``settle_distance_m``
 over ``settle_ticks`` ticks; ``steps_to_end`` is the last tick with motion), collisions
-are contact onsets.  :class:`sim_bridge.episode.EpisodeMonitor` is that one definition, shared with ``swarm-eval``.
+are contact onsets.  :class:`sim_bridge.world.episode.EpisodeMonitor` is that one definition, shared with ``swarm-eval``.
 
 Departures and choices:
 
@@ -74,7 +74,7 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
 from runtime.files import atomic_write_text
 from runtime.links import Link, LinkError, open_link
-from runtime.loop import FIRMWARE_TIMEOUT_S
+from runtime.protocol import CAN_UDP_GROUP, FIRMWARE_TIMEOUT_S, HEARTBEAT_PERIOD_S, SIL_HOST, SIL_PORT_BASE, check_port_base, sil_firmware_address
 from runtime.messages import (
     MAX_ROBOT_ID,
     Heartbeat,
@@ -85,11 +85,11 @@ from runtime.messages import (
     SensorFrame,
     WheelCommand,
 )
-from sim_bridge.env import EnvConfig, SwarmEnv, evaluation_seed
-from sim_bridge.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
-from sim_bridge.faults import FaultProfile, load_fault_profile
-from sim_bridge.tasks import get_task
-from sim_bridge.twin import MAX_ROBOTS, MIN_ROBOTS
+from sim_bridge.world.env import EnvConfig, SwarmEnv, evaluation_seed
+from sim_bridge.world.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
+from sim_bridge.world.faults import FaultProfile, load_fault_profile
+from sim_bridge.world.tasks import get_task
+from sim_bridge.world.twin import MAX_ROBOTS, MIN_ROBOTS
 
 __all__ = [
     "Bridge",
@@ -98,18 +98,10 @@ __all__ = [
     "LinkPlan",
     "TickReport",
     "link_plan",
-    "LINK_KINDS",
-    "DEFAULT_MAVLINK_PORT_BASE",
-    "DEFAULT_CAN_PORT_BASE",
-    "DEFAULT_CAN_GROUP",
 ]
 
 log = logging.getLogger(__name__)
 
-LINK_KINDS = ("mavlink", "can")
-DEFAULT_MAVLINK_PORT_BASE = 14600
-DEFAULT_CAN_GROUP = "239.74.163.2"
-DEFAULT_CAN_PORT_BASE = 43200
 #: how close (relative) a commanded velocity must be to an action-table row to be that row:
 #: above float32 rounding (6e-8) and CAN's 0.1 mm/s on 40 mm/s (2.5e-3 would be too loose
 #: for small rows, so the absolute part covers CAN's quantum)
@@ -131,7 +123,7 @@ class LinkPlan:
 
     kind: str
     port_base: int | None = None
-    group: str = DEFAULT_CAN_GROUP
+    group: str = CAN_UDP_GROUP
     template: str | None = None
 
     @property
@@ -139,17 +131,16 @@ class LinkPlan:
         return "mavlink" if self.kind == "mavlink" else "can"
 
     def runtime_address(self, robot_id: int) -> str:
-        if self.kind == "mavlink":
-            return f"mavlink:udpout:127.0.0.1:{self.port_base + robot_id}"
-        return self.bridge_address(robot_id)
+        return self._address(robot_id, "runtime")
 
     def bridge_address(self, robot_id: int) -> str:
-        if self.kind == "mavlink":
-            return f"mavlink:udpin:127.0.0.1:{self.port_base + robot_id}"
-        if self.kind == "can":
-            return f"can:udp_multicast:{self.group}:{self.port_base + robot_id}"
-        assert self.template is not None
-        return self.template.format(id=robot_id)
+        return self._address(robot_id, "bridge")
+
+    def _address(self, robot_id: int, side: str) -> str:
+        if self.kind == "template":
+            assert self.template is not None
+            return self.template.format(id=robot_id)
+        return sil_firmware_address(self.kind, robot_id, side, port_base=self.port_base, group=self.group)
 
     def ports(self, n_robots: int) -> list[int]:
         """The UDP ports robots 1..n use (empty for a template)."""
@@ -162,19 +153,15 @@ class LinkPlan:
             return f"{self.template} (one bus per robot)"
         if self.kind == "can":
             return f"can:udp_multicast:{self.group}:{self.port_base + 1}.. (one bus per robot)"
-        return f"mavlink udp 127.0.0.1:{self.port_base + 1}.."
+        return f"mavlink udp {SIL_HOST}:{self.port_base + 1}.."
 
 
 def link_plan(link: str, port_base: int | None = None, n_robots: int = 1) -> LinkPlan:
     """The :class:`LinkPlan` of a ``--link`` value: ``mavlink``, ``can`` or a CAN template with ``{id}``."""
     text = link.strip()
     if text in ("mavlink", "can"):
-        base = port_base if port_base is not None else (
-            DEFAULT_MAVLINK_PORT_BASE if text == "mavlink" else DEFAULT_CAN_PORT_BASE
-        )
-        if isinstance(base, bool) or not isinstance(base, int) or not 1 <= base or base + n_robots > 65535:
-            raise ConfigError(f"--port-base must leave ports base+1..base+{n_robots} within 1..65535; got {base!r}")
-        return LinkPlan(text, base)
+        base = SIL_PORT_BASE[text] if port_base is None else port_base
+        return LinkPlan(text, check_port_base(base, n_robots))
     if text.startswith("can:") and "{id}" in text:
         try:
             text.format(id=1)
@@ -219,7 +206,7 @@ class BridgeConfig:
     join_timeout_s: float = 60.0
     signing_key: bytes | None = None
     cut_links: tuple[tuple[int, int], ...] = ()
-    heartbeat_period_s: float = 1.0
+    heartbeat_period_s: float = HEARTBEAT_PERIOD_S
     relay: bool = True
 
     def __post_init__(self) -> None:

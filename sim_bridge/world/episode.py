@@ -9,7 +9,7 @@
   ``settle_ticks``).  *Collisions* = contact onsets: a robot pair touching at tick t that
   did not at t-1 counts once.
 
-``training/evaluate.py`` (in process) and ``sim_bridge/bridge.py`` (real processes) both use
+``training/evaluate.py`` (in process) and ``sim_bridge/sil/bridge.py`` (real processes) both use
 these, so their tables mean the same thing.
 """
 
@@ -20,8 +20,8 @@ import math
 import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract
-from sim_bridge.env import EnvConfig
-from sim_bridge.faults import FaultProfile
+from sim_bridge.world.env import EnvConfig
+from sim_bridge.world.faults import FaultProfile
 
 __all__ = ["EpisodeMonitor", "evaluation_env_config", "SETTLE_TICKS", "SETTLE_DISTANCE_M"]
 

@@ -1,8 +1,8 @@
-"""A PettingZoo ``ParallelEnv`` over :class:`sim_bridge.env.SwarmEnv`.
+"""A PettingZoo ``ParallelEnv`` over :class:`sim_bridge.world.env.SwarmEnv`.
 
 Agents are ``"robot_0" .. "robot_{n-1}"``; each observes its ``[4, 33]`` window and
 picks one of the 5 contract actions.  Rewards are the thesis' per-agent rewards
-(:func:`sim_bridge.rewards.thesis_reward` with the task's U_M and U_C).  The swarm
+(:func:`sim_bridge.world.rewards.thesis_reward` with the task's U_M and U_C).  The swarm
 shares one episode, so every agent terminates or truncates together; agents are
 removed from ``env.agents`` when the episode ends, as PettingZoo expects.
 """
@@ -16,8 +16,8 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from runtime.contract import CONTRACT_V1, Contract
-from sim_bridge.env import EnvConfig, SwarmEnv
-from sim_bridge.rewards import RewardConfig, thesis_reward
+from sim_bridge.world.env import EnvConfig, SwarmEnv
+from sim_bridge.world.rewards import RewardConfig, thesis_reward
 
 __all__ = ["SwarmParallelEnv", "parallel_env"]
 

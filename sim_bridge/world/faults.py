@@ -8,7 +8,7 @@ feeds it ray-cast distances and robot positions, and the software-in-the-loop li
 layer feeds it the same arrays, so both see the same faults for the same seed.
 
 Presets ``none``, ``mild`` and ``harsh`` ship as TOML files in
-``sim_bridge/fault_profiles/``; :func:`load_fault_profile` also accepts a path.
+``sim_bridge/world/fault_profiles/``; :func:`load_fault_profile` also accepts a path.
 
 Randomness.  Every function takes an explicit :class:`numpy.random.Generator`; the
 global RNG is never touched.  The number and order of draws depend only on the
@@ -67,7 +67,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-_PRESET_PACKAGE = "sim_bridge"
+_PRESET_PACKAGE = "sim_bridge.world"
 _PRESET_DIR = "fault_profiles"
 
 _PROB_FIELDS = (

@@ -1,0 +1,84 @@
+"""Protocol constants and default addresses: the one place each is written (``docs/protocol.md``).
+
+Everything here is a fact of the wire protocol or of the local SIL layout that both sides of a
+link must agree on.  The runtime's control loop, the links, the SIL bridge, the launcher and the
+command lines import these names; none of them writes the numbers again.
+
+Timing (contract v1 tau = 0.2 s comes from :mod:`runtime.contract`):
+
+* :data:`FIRMWARE_TIMEOUT_S` -- the firmware stops its wheels when no WheelCommand arrived for
+  this long (enforced by the firmware, or by the bridge's firmware emulation in SIL);
+* :data:`FAILSAFE_TAU` -- the runtime sends stop when no SensorFrame arrived for more than this
+  many control periods;
+* :data:`HEARTBEAT_PERIOD_S` -- every endpoint sends a Heartbeat this often.
+
+Local SIL layout (what ``swarm-runtime`` connects to when given no ``--firmware-link``, and
+where ``swarm-sim`` listens): robot ``k``'s firmware link is UDP port ``port_base + k`` on
+:data:`SIL_HOST`; MAVLink as ``udpout`` (runtime) / ``udpin`` (bridge), CAN as one python-can
+``udp_multicast`` bus per robot on :data:`CAN_UDP_GROUP`.
+"""
+
+from __future__ import annotations
+
+from runtime.errors import ConfigError
+
+__all__ = [
+    "FIRMWARE_TIMEOUT_S",
+    "FAILSAFE_TAU",
+    "HEARTBEAT_PERIOD_S",
+    "LINK_KINDS",
+    "SIL_HOST",
+    "SIL_PORT_BASE",
+    "CAN_UDP_GROUP",
+    "CAN_UDP_PORT",
+    "check_port_base",
+    "sil_firmware_address",
+]
+
+#: The firmware stops its wheels when no WheelCommand arrived for this long.
+FIRMWARE_TIMEOUT_S = 0.5
+#: The runtime sends stop when no SensorFrame arrived for more than this many ticks (tau).
+FAILSAFE_TAU = 2.0
+#: Every endpoint (runtime, firmware, bridge) sends a Heartbeat this often.
+HEARTBEAT_PERIOD_S = 1.0
+
+#: The transports a default (SIL) firmware link can use.
+LINK_KINDS = ("mavlink", "can")
+#: The host of the local SIL bridge.
+SIL_HOST = "127.0.0.1"
+#: Robot k's SIL firmware link uses UDP port base + k.
+SIL_PORT_BASE = {"mavlink": 14600, "can": 43200}
+#: python-can's IPv4 ``udp_multicast`` default group and port (the SIL bridge uses the group
+#: with one port per robot, so each robot has a bus of its own).
+CAN_UDP_GROUP = "239.74.163.2"
+CAN_UDP_PORT = 43113
+
+
+def check_port_base(port_base: int, n_robots: int) -> int:
+    """``port_base`` if ports base+1..base+n all lie in 1..65535; else a :class:`ConfigError`."""
+    if isinstance(port_base, bool) or not isinstance(port_base, int) or port_base < 1 or port_base + n_robots > 65535:
+        raise ConfigError(
+            f"--port-base must leave ports base+1..base+{n_robots} within 1..65535; got {port_base!r}"
+        )
+    return port_base
+
+
+def sil_firmware_address(kind: str, robot_id: int, side: str, *, port_base: int | None = None,
+                         group: str = CAN_UDP_GROUP) -> str:
+    """Robot ``robot_id``'s firmware-link address in the local SIL layout.
+
+    ``kind``: ``mavlink`` or ``can``; ``side``: ``runtime`` (the robot's process) or ``bridge``
+    (the firmware side).  On CAN both sides join the same bus, so the address is the same.
+    """
+    if kind not in LINK_KINDS:
+        raise ConfigError(f"unknown link kind {kind!r}; valid: {', '.join(LINK_KINDS)}")
+    if side not in ("runtime", "bridge"):
+        raise ConfigError(f"unknown link side {side!r}; valid: runtime, bridge")
+    base = SIL_PORT_BASE[kind] if port_base is None else port_base
+    port = base + robot_id
+    if isinstance(base, bool) or not isinstance(base, int) or base < 1 or port > 65535:
+        raise ConfigError(f"--port-base {base} + robot id {robot_id} = port {port}; ports are 1..65535")
+    if kind == "mavlink":
+        mode = "udpout" if side == "runtime" else "udpin"
+        return f"mavlink:{mode}:{SIL_HOST}:{port}"
+    return f"can:udp_multicast:{group}:{port}"
