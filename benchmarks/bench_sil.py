@@ -26,7 +26,6 @@ import platform
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -41,11 +40,9 @@ def _model(folder: Path) -> Path:
 
     if "dispersion" in shipped_tasks():
         return shipped_model_path("dispersion")
-    from hil_tests.models import make_test_model
+    from tests.support.policies import make_test_model
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return make_test_model(folder / "bench.onnx", "dispersion", seed=4)
+    return make_test_model(folder / "bench.onnx", "dispersion", seed=4)
 
 
 def _neighbour_link(radio: str, link: str) -> str | None:

@@ -21,31 +21,24 @@ test no process with the tag may be alive and every UDP port the test used must 
 
 from __future__ import annotations
 
-import contextlib
-import json
+import dataclasses
 import os
-import signal
-import subprocess
 import sys
-import time
 import uuid
-import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
 
 from runtime.contract import CONTRACT_V1
-from sim_bridge.sil.launcher import free_port_base
+from tests.support.policies import make_test_model
+from tests.support.processes import SESSION_TAG_ENV, Processes, UsedPorts, assert_nothing_left_behind
+from tests.support.rig import Rig
 
-SESSION_TAG_ENV = "SWARM_HIL_SESSION"
 #: seed of the test policy whose greedy actions vary with its inputs (equivalence, faults)
 VARIED_MODEL_SEED = 4
 #: seed of a test policy that drives forward whatever it sees (stops are visible)
 FORWARD_MODEL_SEED = 1
-#: how long a stopped process may take to vanish and release its ports before it counts as a leak
-LEAK_GRACE_S = 5.0
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -60,21 +53,6 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "twin: needs the twin's ground truth (trajectory, D_T); skipped on real robots")
     os.environ.setdefault(SESSION_TAG_ENV, uuid.uuid4().hex)
-
-
-@dataclass(frozen=True)
-class Rig:
-    """What the tests run against."""
-
-    hardware: bool
-    firmware_link: str | None = None
-    neighbour_link: str | None = None
-    robot_ids: tuple[int, ...] = (1,)
-    signing_key_file: Path | None = None
-
-    def firmware_address(self, robot_id: int) -> str:
-        assert self.firmware_link is not None
-        return self.firmware_link.format(id=robot_id)
 
 
 @pytest.fixture(scope="session")
@@ -95,214 +73,46 @@ def _twin_only(request: pytest.FixtureRequest, rig: Rig) -> None:
 
 
 # ---- leak checks -------------------------------------------------------------------------------------
-def tagged_processes() -> list[tuple[int, str]]:
-    """Processes (pid, command line) alive with this session's tag, this one excluded."""
-    tag = f"{SESSION_TAG_ENV}={os.environ[SESSION_TAG_ENV]}".encode()
-    found = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
-            continue
-        try:
-            if tag not in (entry / "environ").read_bytes().split(b"\0"):
-                continue
-            stat = (entry / "stat").read_text()
-            if stat.rsplit(")", 1)[1].split()[0] == "Z":
-                continue  # a zombie holds nothing; its parent reaps it
-            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-        except OSError:
-            continue
-        found.append((int(entry.name), cmd.strip()))
-    return found
-
-
-def port_is_free(port: int) -> bool:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        try:
-            sock.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-@dataclass
-class Used:
-    """Ports a test used (checked free afterwards)."""
-
-    ports: list[int] = field(default_factory=list)
-
-
 @pytest.fixture
-def used() -> Used:
-    return Used()
+def used() -> UsedPorts:
+    """Ports the test used: each must be free again after it."""
+    return UsedPorts()
 
 
 @pytest.fixture(autouse=True)
-def _nothing_left_behind(used: Used) -> Iterator[None]:
+def _nothing_left_behind(used: UsedPorts) -> Iterator[None]:
     yield
-    if not sys.platform.startswith("linux"):
-        return
-    # A killed process leaves /proc (its environment unreadable) a moment before the kernel
-    # has closed its sockets, and on a loaded machine that moment can be long: so both the
-    # processes and the ports get the same grace period, and only what outlasts it is a leak.
-    deadline = time.monotonic() + LEAK_GRACE_S
-    left = tagged_processes()
-    busy = [p for p in used.ports if not port_is_free(p)]
-    while (left or busy) and time.monotonic() < deadline:
-        time.sleep(0.1)
-        left = tagged_processes()
-        busy = [p for p in used.ports if not port_is_free(p)]
-    for pid, _ in left:  # do not let one leak fail every later test
-        with contextlib.suppress(OSError):
-            os.kill(pid, signal.SIGKILL)
-    assert not left, f"processes left behind: {left}"
-    assert not busy, f"UDP ports left bound: {busy}"
+    if sys.platform.startswith("linux"):
+        assert_nothing_left_behind(used.ports)
 
 
 # ---- models -----------------------------------------------------------------------------------------------
-def _export(path: Path, seed: int, task: str = "dispersion", contract=CONTRACT_V1) -> Path:
-    from hil_tests.models import make_test_model
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # torch's LSTM export warning: the model is checked at batch 1 and 7
-        return make_test_model(path, task, seed=seed, contract=contract)
-
-
 @pytest.fixture(scope="session")
 def varied_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A test policy whose actions vary with what it sees."""
-    return _export(tmp_path_factory.mktemp("models") / "varied.onnx", VARIED_MODEL_SEED)
+    return make_test_model(tmp_path_factory.mktemp("models") / "varied.onnx", seed=VARIED_MODEL_SEED)
 
 
 @pytest.fixture(scope="session")
 def forward_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A test policy that drives forward (so a stop shows)."""
-    return _export(tmp_path_factory.mktemp("models") / "forward.onnx", FORWARD_MODEL_SEED)
+    return make_test_model(tmp_path_factory.mktemp("models") / "forward.onnx", seed=FORWARD_MODEL_SEED)
 
 
 @pytest.fixture(scope="session")
 def foreign_contract_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A model exported for another contract (tau 0.1 s): every runtime must refuse it."""
-    import dataclasses
-
     other = dataclasses.replace(CONTRACT_V1, tau_s=0.1)
-    return _export(tmp_path_factory.mktemp("models") / "foreign.onnx", VARIED_MODEL_SEED, contract=other)
+    return make_test_model(tmp_path_factory.mktemp("models") / "foreign.onnx", seed=VARIED_MODEL_SEED,
+                           contract=other)
 
 
 # ---- processes ----------------------------------------------------------------------------------------
-class Processes:
-    """Processes a test starts: own process groups, killed and reaped at teardown whatever happened."""
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = folder
-        self.children: list[subprocess.Popen] = []
-
-    def start(self, argv: list[str], name: str) -> subprocess.Popen:
-        out = open(self.folder / f"{name}.out", "ab")
-        try:
-            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                    start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        finally:
-            out.close()
-        self.children.append(proc)
-        return proc
-
-    def output(self, name: str) -> str:
-        path = self.folder / f"{name}.out"
-        return path.read_text(errors="replace") if path.exists() else ""
-
-    def stop(self, proc: subprocess.Popen, sig: int = signal.SIGTERM, wait_s: float = 5.0) -> int | None:
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, sig)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            return proc.wait(wait_s)
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, signal.SIGKILL)
-        return proc.wait(5.0)
-
-    def close(self) -> None:
-        for proc in self.children:
-            if proc.poll() is None:
-                self.stop(proc, signal.SIGKILL)
-            with contextlib.suppress(ProcessLookupError, PermissionError):
-                os.killpg(proc.pid, signal.SIGKILL)  # anything it left in its group
-
-
 @pytest.fixture
 def processes(tmp_path: Path) -> Iterator[Processes]:
+    """Processes the test starts (outputs under ``tmp_path``), killed and reaped at teardown."""
     procs = Processes(tmp_path)
     try:
         yield procs
     finally:
         procs.close()
-
-
-def read_jsonl(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().splitlines():
-        with contextlib.suppress(json.JSONDecodeError):
-            out.append(json.loads(line))
-    return out
-
-
-@dataclass
-class Firmware:
-    """Where the runtime under test finds its robot's firmware (the bridge or a real robot)."""
-
-    rig: Rig
-    robot_ids: tuple[int, ...]
-    addresses: dict[int, str]
-    summary_path: Path | None = None
-    signing_key_file: Path | None = None
-    bridge: subprocess.Popen | None = None
-
-    def summary(self) -> dict:
-        assert self.summary_path is not None
-        return json.loads(self.summary_path.read_text())
-
-
-@contextlib.contextmanager
-def firmware(rig: Rig, processes: Processes, used: Used, tmp_path: Path, *, signing: bool = False,
-             steps: int = 100, n_robots: int = 2) -> Iterator[Firmware]:
-    """The firmware side for the hardware-capable tests.
-
-    Twin: a real-time ``swarm-sim`` process with ``n_robots`` (MAVLink; signed when asked),
-    running ``steps`` ticks without waiting for runtimes, stopped at the end.  Hardware: the
-    given links.
-    """
-    if rig.hardware:
-        if signing and rig.signing_key_file is None:
-            pytest.skip("this test needs --signing-key-file on real robots")
-        yield Firmware(rig, rig.robot_ids, {k: rig.firmware_address(k) for k in rig.robot_ids},
-                       signing_key_file=rig.signing_key_file)
-        return
-    from sim_bridge.sil.bridge import link_plan
-
-    base = free_port_base(n_robots)
-    used.ports += [base + k for k in range(1, n_robots + 1)]
-    key_file = None
-    if signing:
-        key_file = tmp_path / "swarm.key"
-        key_file.write_bytes(os.urandom(32))
-    summary = tmp_path / "bridge.json"
-    ticks = tmp_path / "bridge-ticks.jsonl"
-    argv = [sys.executable, "-m", "sim_bridge.sil.cli", "--task", "dispersion", "--robots", str(n_robots),
-            "--link", "mavlink", "--port-base", str(base), "--realtime", "--steps", str(steps), "--no-settle-stop",
-            "--join-timeout-s", "0", "--json", str(summary), "--tick-log", str(ticks), "--quiet"]
-    if key_file is not None:
-        argv += ["--signing-key-file", str(key_file)]
-    bridge = processes.start(argv, "bridge")
-    deadline = time.monotonic() + 60.0
-    while not any(line.get("event") == "ready" for line in read_jsonl(ticks)):
-        assert bridge.poll() is None, f"the bridge exited: {processes.output('bridge')}"
-        assert time.monotonic() < deadline, "the bridge did not get ready"
-        time.sleep(0.05)
-    plan = link_plan("mavlink", base, n_robots)
-    fw = Firmware(rig, (1,), {k: plan.runtime_address(k) for k in range(1, n_robots + 1)}, summary, key_file, bridge)
-    try:
-        yield fw
-    finally:
-        processes.stop(bridge, signal.SIGTERM)

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from tests.support.logs import read_jsonl
 
 from runtime.contract import CONTRACT_V1
-from hil_tests.conftest import read_jsonl
 from runtime.policy import OnnxPolicy
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 from runtime.guard import GuardConfig

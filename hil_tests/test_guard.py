@@ -12,8 +12,8 @@ import os
 
 import numpy as np
 import pytest
+from tests.support.logs import read_jsonl
 
-from hil_tests.conftest import read_jsonl
 from runtime.guard import GuardConfig
 from runtime.policy import OnnxPolicy
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from hil_tests.conftest import firmware, read_jsonl
 from runtime.contract import CONTRACT_V1
-from runtime.links import open_link
-from runtime.messages import Heartbeat, RobotStatus, Role, SensorFrame
+from runtime.messages import RobotStatus
+from tests.support.logs import read_jsonl
+from tests.support.rig import firmware, observe_sensor_frames
 
 pytestmark = pytest.mark.slow
 
@@ -55,25 +55,6 @@ def test_the_runtime_answers_every_sensor_frame_with_a_wheel_command(rig, proces
         assert fw.summary()["robots"][robot - 1]["commands"] >= 15
 
 
-def _observe(address: str, robot_id: int, key: Path | None, seconds: float) -> list[SensorFrame]:
-    """Take the runtime's seat on the link and record the robot's SensorFrames."""
-    options = {"robot_id": robot_id, "role": "runtime"}
-    if key is not None:
-        options["signing_key_file"] = key
-    frames: list[SensorFrame] = []
-    with open_link(address, **options) as link:
-        end = time.monotonic() + seconds
-        next_hello = 0.0
-        while time.monotonic() < end:
-            if time.monotonic() >= next_hello:  # a udpin firmware replies to whoever spoke last
-                link.send(Heartbeat(robot_id=robot_id, seq=0, role=Role.RUNTIME))
-                next_hello = time.monotonic() + 0.5
-            record = link.recv(0.05)
-            if isinstance(record, SensorFrame):
-                frames.append(record)
-    return frames
-
-
 def test_the_firmware_stops_the_wheels_within_half_a_second_of_a_killed_runtime(rig, processes, used, tmp_path,
                                                                                  forward_model):
     with firmware(rig, processes, used, tmp_path) as fw:
@@ -83,7 +64,7 @@ def test_the_firmware_stops_the_wheels_within_half_a_second_of_a_killed_runtime(
                                "runtime")
         _wait_for(lambda: sum(line.get("event") == "tick" for line in read_jsonl(log)) >= 5, 60, "5 policy steps")
         processes.stop(proc, signal.SIGKILL)  # no goodbye: the runtime cannot send its stop
-        frames = _observe(fw.addresses[robot], robot, fw.signing_key_file, 2.0)
+        frames = observe_sensor_frames(fw.addresses[robot], robot, fw.signing_key_file, 2.0)
     last = [line for line in read_jsonl(log) if line.get("event") == "tick"][-1]
     assert last["action"] == 1, "the robot was driving"
     # the last command left right after frame `last`; by the firmware's clock the wheels must be

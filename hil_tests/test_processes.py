@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from hil_tests.conftest import read_jsonl, tagged_processes
 from sim_bridge.sil.launcher import free_port_base
+from tests.support.logs import read_jsonl
+from tests.support.processes import tagged_processes
 
 pytestmark = pytest.mark.twin
 

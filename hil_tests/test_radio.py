@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import pytest
+from tests.support.logs import read_jsonl
 
-from hil_tests.conftest import read_jsonl
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 
 pytestmark = [pytest.mark.twin, pytest.mark.slow]

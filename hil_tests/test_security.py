@@ -12,8 +12,7 @@ import sys
 
 import pytest
 
-from hil_tests.conftest import firmware
-from hil_tests.test_links import _observe
+from tests.support.rig import firmware, observe_sensor_frames
 
 pytestmark = pytest.mark.slow
 
@@ -40,7 +39,7 @@ def test_unsigned_and_forged_wheel_commands_from_a_rogue_process_move_no_robot(r
         if not address.startswith("mavlink:"):
             pytest.skip("message signing exists on MAVLink links only")
         rogue = processes.start([sys.executable, "-c", ROGUE, address, str(robot), "3.0"], "rogue")
-        frames = _observe(address, robot, fw.signing_key_file, 2.5)
+        frames = observe_sensor_frames(address, robot, fw.signing_key_file, 2.5)
         assert rogue.wait(20) == 0, processes.output("rogue")
     assert len(frames) >= 8, "the observer (holding the key) gets the robot's frames"
     assert len({f.pose for f in frames}) == 1, "no rogue command moved the robot"

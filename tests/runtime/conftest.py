@@ -1,13 +1,12 @@
 """Fixtures for the runtime loop and CLI tests: a small ONNX policy, links, a fake bridge.
 
-The policy is the thesis' LSTM Q-network with fixed random weights (no training run),
-exported by ``export.onnx_export.export_onnx`` with its contract metadata, so the runtime
-loads it exactly as it loads a shipped model.
+The policy is :func:`tests.support.policies.make_test_model`: the thesis' LSTM Q-network
+with fixed random weights (no training run), exported with its contract metadata, so the
+runtime loads it exactly as it loads a shipped model.
 """
 
 from __future__ import annotations
 
-import socket
 import time
 from collections import deque
 from pathlib import Path
@@ -16,42 +15,15 @@ import pytest
 
 from runtime.links.base import Link
 from runtime.messages import Record
+from tests.support.policies import make_test_model
 
 MODEL_SEED = 9  # a seed whose greedy actions vary and depend on the neighbour blocks
-
-
-def make_policy_model(path: Path, seed: int = MODEL_SEED, task: str = "dispersion") -> Path:
-    """Export a fresh LSTMQNetwork (seeded Glorot weights) as a contract-carrying ONNX policy."""
-    import torch
-
-    from export.onnx_export import export_onnx
-    from runtime.contract import CONTRACT_V1
-    from training.model_io import LoadedModel
-    from training.modules import LSTMQNetwork, QNetworkConfig
-
-    network = LSTMQNetwork(QNetworkConfig(), generator=torch.Generator().manual_seed(seed)).eval()
-    loaded = LoadedModel(
-        path=path.with_suffix(".pt"),
-        task=task,
-        preset="test-fixture",
-        seed=seed,
-        network=network,
-        config={},
-        contract=CONTRACT_V1.to_dict(),
-        metrics_summary={},
-        raw={},
-    )
-    return export_onnx(loaded, path)
 
 
 @pytest.fixture(scope="session")
 def policy_model(tmp_path_factory) -> Path:
     """Path of the test policy (ONNX)."""
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # torch's LSTM batch-size export warning
-        return make_policy_model(tmp_path_factory.mktemp("policy") / "dispersion.onnx")
+    return make_test_model(tmp_path_factory.mktemp("policy") / "dispersion.onnx", seed=MODEL_SEED)
 
 
 @pytest.fixture(scope="session")
@@ -83,32 +55,3 @@ class MemoryLink(Link):
         if timeout_s:
             time.sleep(min(timeout_s, 0.01))
         return None
-
-
-class FakeClock:
-    """A monotonic clock the test moves by hand."""
-
-    def __init__(self, start_s: float = 100.0) -> None:
-        self.now_s = start_s
-
-    def __call__(self) -> float:
-        return self.now_s
-
-    def advance(self, seconds: float) -> float:
-        self.now_s += seconds
-        return self.now_s
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-def udp_port_is_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        try:
-            probe.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-        return True

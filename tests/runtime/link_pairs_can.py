@@ -8,7 +8,6 @@ bus the links use.
 
 from __future__ import annotations
 
-import socket
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +19,7 @@ from runtime.links import can_codec as codec
 from runtime.messages import SensorFrame
 from runtime.protocol import CAN_UDP_GROUP
 from tests.runtime.link_pairs import LinkPair
+from tests.support.network import ANY_INTERFACE, free_udp_port
 
 ROBOT = 3
 NEIGHBOUR = 4
@@ -29,13 +29,6 @@ NEIGHBOUR = 4
 class CanLinkPair(LinkPair):
     #: a second runtime (another robot) on the same network as ``runtime``
     neighbour: Link | None = None
-
-
-def free_udp_port() -> int:
-    """A UDP port nobody on this host uses right now (so parallel test runs do not share a group)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("", 0))
-        return probe.getsockname()[1]
 
 
 def _lose_next_transfer(bus: can.BusABC) -> Callable[[], None]:
@@ -94,7 +87,7 @@ def _virtual(fd: bool) -> Callable[[], CanLinkPair]:
 
 
 def _udp_multicast() -> CanLinkPair:
-    return make_pair(f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port()}", False)
+    return make_pair(f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port(ANY_INTERFACE)}", False)
 
 
 PAIRS: dict[str, Callable[[], LinkPair]] = {

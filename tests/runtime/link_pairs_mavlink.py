@@ -27,6 +27,7 @@ from runtime.links.mavlink_codec import MavlinkCodec, SigningConfig
 from runtime.links.mavlink_link import MavlinkLink
 from runtime.messages import Heartbeat, Role
 from tests.runtime.link_pairs import LinkPair
+from tests.support.network import free_udp_port
 
 ROBOT = 3
 NEIGHBOUR = 4
@@ -38,12 +39,6 @@ TEST_KEY = hashlib.sha256(b"swarm-deploy contract-suite key").digest()
 class MavlinkLinkPair(LinkPair):
     #: a second runtime (another robot) on the same network as ``runtime``, where there is one
     neighbour: Link | None = None
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def corrupt_heartbeat(key: bytes | None, bit: int = 3) -> bytes:

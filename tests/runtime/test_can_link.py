@@ -17,7 +17,7 @@ from runtime.links import can_codec as codec
 from runtime.links.can_link import CanLink, parse_can_address
 from runtime.protocol import CAN_UDP_GROUP, CAN_UDP_PORT
 from runtime.messages import Heartbeat, NeighbourState, Role, SensorFrame, WheelCommand
-from tests.runtime.link_pairs_can import free_udp_port
+from tests.support.network import ANY_INTERFACE, free_udp_port
 
 SENSOR = SensorFrame(3, 1, 0.5, (0.1,) * 8, (0.0, 0.0, 0.0))
 
@@ -98,7 +98,7 @@ def test_firmware_rejects_wheel_commands_from_another_robots_runtime(links) -> N
 
 
 def test_a_runtime_ignores_other_robots_firmware_and_its_own_echo(links) -> None:
-    address = f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port()}"  # multicast loops frames back
+    address = f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port(ANY_INTERFACE)}"  # multicast loops frames back
     runtime = links(address, robot_id=3, role="runtime")
     other_firmware = links(address, robot_id=5, role="firmware")
     other_firmware.send(SensorFrame(5, 1, 0.5, (0.1,) * 8, (0.0, 0.0, 0.0)))
@@ -161,7 +161,7 @@ def test_an_interface_that_went_down_raises_link_error(links) -> None:
 
 # ---- receive robustness -----------------------------------------------------------------------
 def test_stray_datagrams_on_the_multicast_port_are_counted_and_reception_goes_on(links) -> None:
-    port = free_udp_port()
+    port = free_udp_port(ANY_INTERFACE)
     address = f"can:udp_multicast:{CAN_UDP_GROUP}:{port}"
     runtime = links(address, robot_id=3, role="runtime")
     firmware = links(address, robot_id=3, role="firmware")

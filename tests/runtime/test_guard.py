@@ -10,7 +10,8 @@ from runtime.errors import ConfigError, UnknownNameError
 from runtime.guard import REASON_ISOLATED, REASON_NONE, REASON_OBSTACLE, GuardConfig, SafetyGuard, parse_guard
 from runtime.loop import RobotRuntime, RuntimeConfig
 from runtime.messages import NeighbourState, SensorFrame, WheelCommand
-from tests.runtime.conftest import FakeClock, MemoryLink
+from tests.runtime.conftest import MemoryLink
+from tests.support.fakes import FakeClock
 
 ROBOT = 2
 TAU = CONTRACT_V1.tau_s

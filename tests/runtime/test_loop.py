@@ -29,7 +29,8 @@ from runtime.errors import ConfigError
 from runtime.links import Link, open_link
 from runtime.loop import RobotRuntime, RuntimeConfig
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
-from tests.runtime.conftest import FakeClock, MemoryLink
+from tests.runtime.conftest import MemoryLink
+from tests.support.fakes import FakeClock
 
 ROBOT = 3
 TAU = CONTRACT_V1.tau_s

@@ -40,7 +40,8 @@ from runtime.links.mavlink_codec import (
 )
 from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
 from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
-from tests.runtime.link_pairs_mavlink import free_udp_port, make_udp_pair
+from tests.runtime.link_pairs_mavlink import make_udp_pair
+from tests.support.network import free_udp_port
 
 ROBOT = 3
 INF = math.inf

@@ -20,7 +20,7 @@ from runtime.protocol import sil_firmware_address
 from runtime.contract import CONTRACT_V1
 from runtime.links import open_link
 from runtime.messages import Heartbeat, Role, SensorFrame, WheelCommand
-from tests.runtime.conftest import udp_port_is_free
+from tests.support.network import udp_port_is_free
 
 ROBOT = 3
 TAU = CONTRACT_V1.tau_s

@@ -1,0 +1,54 @@
+"""Test support: the one home of fakes, builders and helpers the test suites and benchmarks share.
+
+Modules (everything is also importable from ``tests.support`` itself):
+
+* :mod:`tests.support.fakes`      :class:`FakeClock`, a clock the test moves by hand;
+* :mod:`tests.support.network`    :func:`free_udp_port`, :func:`udp_port_is_free`;
+* :mod:`tests.support.policies`   the test policy: :func:`make_test_model` (seeded, untrained, exported
+  like a shipped model), :func:`make_test_network`, :func:`export_test_network`;
+* :mod:`tests.support.logs`       :func:`read_jsonl` / :func:`parse_jsonl` for tick logs;
+* :mod:`tests.support.processes`  :class:`Processes` a test starts and the leak check
+  (:func:`tagged_processes`, :func:`assert_nothing_left_behind`);
+* :mod:`tests.support.rig`        the SIL / HIL rig: :class:`Rig`, :func:`firmware`,
+  :func:`observe_sensor_frames`.
+
+Conftest modules hold only fixtures and pytest hooks; they call into this package.
+Nothing here imports torch, pybullet or the simulator at import time.
+"""
+
+from tests.support.fakes import FakeClock
+from tests.support.logs import parse_jsonl, read_jsonl
+from tests.support.network import ANY_INTERFACE, LOOPBACK, free_udp_port, udp_port_is_free
+from tests.support.policies import export_test_network, make_test_model, make_test_network
+from tests.support.processes import (
+    LEAK_GRACE_S,
+    SESSION_TAG_ENV,
+    Processes,
+    UsedPorts,
+    assert_nothing_left_behind,
+    tagged_processes,
+)
+from tests.support.rig import Firmware, Rig, firmware, observe_sensor_frames
+
+__all__ = [
+    "FakeClock",
+    "parse_jsonl",
+    "read_jsonl",
+    "ANY_INTERFACE",
+    "LOOPBACK",
+    "free_udp_port",
+    "udp_port_is_free",
+    "export_test_network",
+    "make_test_model",
+    "make_test_network",
+    "LEAK_GRACE_S",
+    "SESSION_TAG_ENV",
+    "Processes",
+    "UsedPorts",
+    "assert_nothing_left_behind",
+    "tagged_processes",
+    "Firmware",
+    "Rig",
+    "firmware",
+    "observe_sensor_frames",
+]
