@@ -124,7 +124,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     def on_tick(r: TickReport) -> None:
         emit({"event": "tick", **r.__dict__})
         if not args.quiet:
-            print(f"tick {r.tick:5d}  D_T {r.dt_total:10.3f}  D_T/n {r.dt_per_robot:8.3f}  "
+            print(f"tick {r.tick:5d}  D_T {r.total_discrepancy:10.3f}  D_T/n {r.discrepancy_per_robot:8.3f}  "
                   f"answered {r.answered}/{r.live}  collisions {r.collisions}", flush=True)
 
     stopped_by: list[int] = []
@@ -237,7 +237,7 @@ def sil_main(argv: list[str] | None = None) -> int:
 
     def on_tick(line: dict[str, Any]) -> None:
         if args.verbose:
-            print(f"tick {line['tick']:5d}  D_T/n {line['dt_per_robot']:8.3f}  answered {line['answered']}/{line['live']}",
+            print(f"tick {line['tick']:5d}  D_T/n {line['discrepancy_per_robot']:8.3f}  answered {line['answered']}/{line['live']}",
                   flush=True)
 
     previous = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_EXIT}

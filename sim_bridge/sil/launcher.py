@@ -869,9 +869,9 @@ def run_sil(
         if figure_path is not None and report.summary.get("trajectory"):
             report.figure = str(trajectory_figure(report.summary, figure_path))
         if json_path is not None:
-            from sim_bridge.sil.bridge import _jsonable
+            from sim_bridge.sil.summary import jsonable
 
-            atomic_write_text(json_path, json.dumps(_jsonable(report.to_dict()), indent=1))
+            atomic_write_text(json_path, json.dumps(jsonable(report.to_dict()), indent=1))
         return report
     finally:
         run.cleanup()

@@ -20,7 +20,8 @@ from runtime.contract import CONTRACT_V1, readings_from_distances
 from runtime.errors import ConfigError
 from runtime.links import LinkError, open_link
 from runtime.messages import RobotStatus, WheelCommand
-from sim_bridge.sil.bridge import Bridge, BridgeConfig, EpisodeMonitor, link_plan, write_summary
+from sim_bridge.sil.bridge import Bridge, BridgeConfig, link_plan, write_summary
+from sim_bridge.world.episode import EpisodeMonitor
 from sim_bridge.world.env import EnvConfig, SwarmEnv
 from sim_bridge.world.faults import FaultProfile
 from sim_bridge.sil.launcher import free_port_base

@@ -1,0 +1,180 @@
+"""Configuration of a bridge run and where each robot's firmware link lives (:class:`LinkPlan`).
+
+The local SIL layout itself (ports ``base + robot id``, the CAN group, the host) is defined once
+in :mod:`runtime.protocol`; a :class:`LinkPlan` applies it, or a user's CAN address template,
+to both sides of every robot's link.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from runtime.errors import ConfigError
+from runtime.messages import MAX_ROBOT_ID
+from runtime.protocol import CAN_UDP_GROUP, FIRMWARE_TIMEOUT_S, HEARTBEAT_PERIOD_S, SIL_HOST, SIL_PORT_BASE, check_port_base, sil_firmware_address
+from sim_bridge.world.env import EnvConfig, evaluation_seed
+from sim_bridge.world.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, evaluation_env_config
+from sim_bridge.world.faults import FaultProfile, load_fault_profile
+from sim_bridge.world.tasks import get_task
+from sim_bridge.world.twin import MAX_ROBOTS, MIN_ROBOTS
+
+__all__ = ["BridgeConfig", "LinkPlan", "link_plan"]
+
+
+# ---- addresses --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LinkPlan:
+    """Where each robot's firmware link lives, for the runtime's side and the bridge's.
+
+    ``kind`` is ``mavlink`` (UDP on 127.0.0.1, the runtime sends to ``port_base + id``,
+    the bridge listens there), ``can`` (each robot its own ``udp_multicast`` bus
+    ``group:port_base + id``; both sides join it) or ``template``: a CAN address with
+    ``{id}`` in it, the same for both sides (e.g. ``can:socketcan:vcan{id}``).
+    """
+
+    kind: str
+    port_base: int | None = None
+    group: str = CAN_UDP_GROUP
+    template: str | None = None
+
+    @property
+    def scheme(self) -> str:
+        return "mavlink" if self.kind == "mavlink" else "can"
+
+    def runtime_address(self, robot_id: int) -> str:
+        return self._address(robot_id, "runtime")
+
+    def bridge_address(self, robot_id: int) -> str:
+        return self._address(robot_id, "bridge")
+
+    def _address(self, robot_id: int, side: str) -> str:
+        if self.kind == "template":
+            assert self.template is not None
+            return self.template.format(id=robot_id)
+        return sil_firmware_address(self.kind, robot_id, side, port_base=self.port_base, group=self.group)
+
+    def ports(self, n_robots: int) -> list[int]:
+        """The UDP ports robots 1..n use (empty for a template)."""
+        if self.port_base is None:
+            return []
+        return [self.port_base + k for k in range(1, n_robots + 1)]
+
+    def describe(self) -> str:
+        if self.kind == "template":
+            return f"{self.template} (one bus per robot)"
+        if self.kind == "can":
+            return f"can:udp_multicast:{self.group}:{self.port_base + 1}.. (one bus per robot)"
+        return f"mavlink udp {SIL_HOST}:{self.port_base + 1}.."
+
+
+def link_plan(link: str, port_base: int | None = None, n_robots: int = 1) -> LinkPlan:
+    """The :class:`LinkPlan` of a ``--link`` value: ``mavlink``, ``can`` or a CAN template with ``{id}``."""
+    text = link.strip()
+    if text in ("mavlink", "can"):
+        base = SIL_PORT_BASE[text] if port_base is None else port_base
+        return LinkPlan(text, check_port_base(base, n_robots))
+    if text.startswith("can:") and "{id}" in text:
+        try:
+            text.format(id=1)
+        except (KeyError, IndexError, ValueError):
+            raise ConfigError(f"link template {text!r} may only contain the placeholder {{id}}") from None
+        return LinkPlan("template", None, template=text)
+    raise ConfigError(
+        f"unknown link {link!r}; valid: mavlink, can, or a CAN address template with {{id}} "
+        "(e.g. can:socketcan:vcan{id}: one bus per robot)"
+    )
+
+
+# ---- configuration ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BridgeConfig:
+    """One bridge run.  ``seed`` is the *run* seed: the episode uses ``evaluation_seed(seed, n, 0)``.
+
+    ``answer_timeout_s``: lockstep, how long to wait for each robot's NeighbourState and
+    WheelCommand of a tick.  ``join_timeout_s``: how long to wait before tick 0 for every
+    robot to be heard (0: start at once; robots that join later are served from then on).
+    ``cut_links``: fault injection, ``(robot_id, tick)``: from that tick the robot's firmware
+    link carries nothing either way (a cut cable).  ``stop_when_settled``: end the episode when
+    the swarm settles (the evaluation protocol) instead of always running ``max_steps``.
+    ``relay``: the bridge is the radio (default).  False: runtimes share a neighbour link of
+    their own (hardware style), the bridge relays nothing; real time only, and the fault
+    profile's message faults cannot apply.
+    """
+
+    task: str
+    n_robots: int
+    link: str = "mavlink"
+    port_base: int | None = None
+    lockstep: bool = False
+    faults: str | FaultProfile = "none"
+    seed: int = 0
+    max_steps: int = 200
+    stop_when_settled: bool = True
+    settle_ticks: int = SETTLE_TICKS
+    settle_distance_m: float = SETTLE_DISTANCE_M
+    firmware_timeout_s: float = FIRMWARE_TIMEOUT_S  # the protocol's watchdog (docs/protocol.md)
+    answer_timeout_s: float = 2.0
+    join_timeout_s: float = 60.0
+    signing_key: bytes | None = None
+    cut_links: tuple[tuple[int, int], ...] = ()
+    heartbeat_period_s: float = HEARTBEAT_PERIOD_S
+    relay: bool = True
+
+    def __post_init__(self) -> None:
+        top = min(MAX_ROBOTS, MAX_ROBOT_ID)
+        if isinstance(self.n_robots, bool) or not isinstance(self.n_robots, int) or not MIN_ROBOTS <= self.n_robots <= top:
+            raise ConfigError(f"the twin runs {MIN_ROBOTS}..{top} robots; got {self.n_robots!r}")
+        get_task(self.task).validate_robot_count(self.n_robots)
+        link_plan(self.link, self.port_base, self.n_robots)
+        if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise ConfigError(f"max_steps must be an integer >= 1; got {self.max_steps!r}")
+        for name in ("firmware_timeout_s", "answer_timeout_s"):
+            if not (isinstance(getattr(self, name), (int, float)) and getattr(self, name) > 0):
+                raise ConfigError(f"{name} must be > 0 seconds; got {getattr(self, name)!r}")
+        if not (isinstance(self.join_timeout_s, (int, float)) and self.join_timeout_s >= 0):
+            raise ConfigError(f"join_timeout_s must be >= 0 seconds; got {self.join_timeout_s!r}")
+        if self.signing_key is not None and link_plan(self.link, self.port_base, self.n_robots).scheme != "mavlink":
+            raise ConfigError("message signing exists on MAVLink only; use --link mavlink or drop the signing key")
+        if not self.relay:
+            profile = self.faults if isinstance(self.faults, FaultProfile) else load_fault_profile(self.faults)
+            if self.lockstep:
+                raise ConfigError("lockstep needs the bridge as the radio (its rounds include the neighbour states); "
+                                  "drop the neighbour link or use real time")
+            if profile.has_message_faults:
+                raise ConfigError(f"fault profile {profile.name!r} has message faults, which only the bridge's radio "
+                                  "applies; drop the neighbour link or use a profile without message faults")
+        for robot_id, tick in self.cut_links:
+            if not (isinstance(robot_id, int) and 1 <= robot_id <= self.n_robots and isinstance(tick, int) and tick >= 0):
+                raise ConfigError(
+                    f"a cut link is (robot id 1..{self.n_robots}, tick >= 0); got ({robot_id!r}, {tick!r})"
+                )
+
+    @property
+    def plan(self) -> LinkPlan:
+        return link_plan(self.link, self.port_base, self.n_robots)
+
+    @property
+    def env_seed(self) -> int:
+        return evaluation_seed(self.seed, self.n_robots, 0)
+
+    def env_config(self) -> EnvConfig:
+        """The evaluation protocol's episode: never ends on collision, completion or divergence."""
+        return evaluation_env_config(self.task, self.n_robots, self.max_steps, self.faults)
+
+    def describe(self, faults_name: str) -> dict[str, Any]:
+        """The run's settings as they open its summary (JSON-ready; the signing key itself is left out)."""
+        return {
+            "task": self.task,
+            "n_robots": self.n_robots,
+            "mode": "lockstep" if self.lockstep else "realtime",
+            "link": self.link,
+            "link_plan": self.plan.describe(),
+            "faults": faults_name,
+            "seed": self.seed,
+            "env_seed": self.env_seed,
+            "signing": self.signing_key is not None,
+            "radio_by": "bridge" if self.relay else "the runtimes' own neighbour link",
+            "max_steps": self.max_steps,
+            "cut_links": [list(c) for c in self.cut_links],
+        }

@@ -1,0 +1,264 @@
+"""One twin robot's firmware as the bridge plays it: its link, its watchdog, what it heard.
+
+A :class:`FirmwareEmulator` is what a real robot's microcontroller would be on the other end of
+``swarm-runtime``'s firmware link: it sends SensorFrames and Heartbeats, takes WheelCommands,
+and stops the wheels when commands stop coming (the protocol's watchdog,
+:data:`runtime.protocol.FIRMWARE_TIMEOUT_S`).  The bridge owns one per robot and decides *when*
+things happen (lockstep rounds or the real-time clock); the emulator keeps the per-robot state
+and the counters the run summary reports.
+
+:class:`CommandSnap` turns a received command into the twin's wheel input: a command that equals
+a row of the contract's action table within the link's quantisation (MAVLink carries float32,
+CAN 0.1 mm/s) drives the twin with that row exactly, so a lossy encoding does not make SIL drift
+from the in-process run; any other command is used as sent.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import selectors
+import time
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+import numpy as np
+
+from runtime.contract import Contract
+from runtime.links import Link, LinkError
+from runtime.messages import Heartbeat, Record, RobotStatus, Role, SensorFrame, WheelCommand
+
+__all__ = ["FirmwareEmulator", "FirmwareSet", "CommandSnap"]
+
+log = logging.getLogger(__name__)
+
+#: how close (relative) a commanded velocity must be to an action-table row to be that row:
+#: above float32 rounding (6e-8) and CAN's 0.1 mm/s on 40 mm/s (2.5e-3 would be too loose
+#: for small rows, so the absolute part covers CAN's quantum)
+_SNAP_REL = 1e-6
+_SNAP_ABS_MPS = 0.6e-4
+_SNAP_ABS_RADPS = 0.6e-3
+
+
+class FirmwareEmulator:
+    """The firmware side of robot ``robot_id``'s link (twin robot ``robot_id - 1``).
+
+    Lockstep: :meth:`begin_round` clears the round's answers, :meth:`take` files what arrives
+    (``state_seq`` / ``command`` of the round), the bridge waits until :meth:`answered`.
+    Real time: :meth:`take` keeps the latest command and its arrival time; :meth:`wheel_input`
+    applies the watchdog at each tick boundary.
+    """
+
+    def __init__(self, robot_id: int, link: Link) -> None:
+        self.robot_id = robot_id
+        self.link = link
+        self.heard = False  # any record heard since the start (or since it went silent)
+        self.wait_from = 0  # lockstep: the first tick whose answers are waited for (heard before its frame)
+        self.last_heard_s = -math.inf
+        self.state_seq = -1  # lockstep: the NeighbourState of this round arrived
+        self.command: WheelCommand | None = None  # lockstep: this round's command
+        self.latest: WheelCommand | None = None  # real time: the newest command ...
+        self.latest_at_s = -math.inf  # ... and when it arrived
+        self.status = RobotStatus.OK
+        self.commands = 0
+        self.missed = 0  # ticks its wheels did not follow a command (silent, or stopped by the watchdog)
+        self.stale = 0  # answers for a tick already past
+        self.send_errors = 0
+        self.timeouts = 0  # watchdog stops (real time) / silences (lockstep)
+
+    # ---- sending ----------------------------------------------------------------------------
+    def send(self, record: Record) -> bool:
+        """Send on the robot's link; a failure is counted and logged (rarely), never raised."""
+        try:
+            self.link.send(record)
+            return True
+        except LinkError as exc:
+            self.send_errors += 1
+            if self.send_errors == 1 or self.send_errors % 100 == 0:
+                log.warning("robot %d: send failed (%d so far): %s", self.robot_id, self.send_errors, exc)
+            return False
+
+    def send_frame(self, t: int, time_s: float, sensing: Any, status: RobotStatus) -> bool:
+        """SensorFrame(seq ``t``) with the readings and pose the world observed for this robot."""
+        k = self.robot_id - 1
+        pose = sensing.poses[k]
+        return self.send(SensorFrame(
+            robot_id=self.robot_id,
+            seq=t,
+            time_s=time_s,
+            readings_m=tuple(sensing.distances_m[k].tolist()),
+            pose=(float(pose[0]), float(pose[1]), float(pose[2])),
+            pose_valid=True,
+            status=status,
+        ))
+
+    def send_heartbeat(self, seq: int) -> bool:
+        return self.send(Heartbeat(robot_id=self.robot_id, seq=seq, role=Role.FIRMWARE, status=self.status))
+
+    def send_marker(self, t: int) -> bool:
+        """The lockstep round marker: "every neighbour state of tick t has been relayed, act now"."""
+        return self.send(Heartbeat(robot_id=self.robot_id, seq=t, role=Role.BRIDGE, status=RobotStatus.OK))
+
+    # ---- receiving --------------------------------------------------------------------------
+    def hear(self, now_s: float, tick: int, started: bool) -> None:
+        """Note that the robot's runtime was heard (it said anything at all)."""
+        if not self.heard:
+            if tick > 0:
+                log.info("robot %d heard (again) at tick %d", self.robot_id, tick)
+            self.heard = True
+            # it cannot have this tick's frame: wait for its answers from the next tick on
+            self.wait_from = tick + 1 if tick > 0 or started else 0
+        self.last_heard_s = now_s
+
+    def take_command(self, command: WheelCommand, now_s: float, tick: int, lockstep: bool) -> None:
+        self.commands += 1
+        if not lockstep:
+            self.latest, self.latest_at_s = command, now_s
+        elif command.seq == tick:
+            self.command = command
+        else:
+            self.stale += 1
+
+    def take_state_seq(self, seq: int, tick: int) -> None:
+        """Lockstep: a NeighbourState carrying ``seq`` arrived from this robot."""
+        if seq == tick:
+            self.state_seq = seq
+        elif seq < tick:
+            self.stale += 1
+
+    # ---- lockstep ---------------------------------------------------------------------------
+    def begin_round(self) -> None:
+        self.state_seq, self.command = -1, None
+
+    def expected(self, tick: int) -> bool:
+        """Whether the bridge waits for this robot's answers of ``tick``."""
+        return self.heard and self.wait_from <= tick
+
+    def give_up(self, what: str, tick: int, timeout_s: float) -> None:
+        """No answer within the timeout: not waited for again until heard (a dead runtime costs one timeout)."""
+        self.heard = False
+        self.timeouts += 1
+        log.warning("robot %d sent no %s for tick %d within %.1f s; it holds still until heard again",
+                    self.robot_id, what, tick, timeout_s)
+
+    # ---- real time --------------------------------------------------------------------------
+    def wheel_input(self, tick_start_s: float, tau_s: float, timeout_s: float) -> tuple[WheelCommand | None, float]:
+        """The command the wheels follow this tick and for what fraction of it (the watchdog).
+
+        The watchdog fires ``timeout_s`` after the last command arrived, at that exact moment
+        inside the tick: the twin's arc over a fraction ``f`` of a tick is the command's arc
+        scaled by ``f``.  A cut link stops commands arriving, not the wheels: this does.
+        """
+        if self.latest is None:
+            self.missed += 1
+            return None, 0.0
+        f = (self.latest_at_s + timeout_s - tick_start_s) / tau_s
+        if f < 1.0:
+            if self.status is not RobotStatus.STOPPED_BY_TIMEOUT:
+                self.timeouts += 1
+                log.info("robot %d: no WheelCommand for %.2f s, wheels stopped", self.robot_id, timeout_s)
+            self.status = RobotStatus.STOPPED_BY_TIMEOUT
+            if f <= 0.0:
+                self.missed += 1
+        else:
+            self.status = RobotStatus.OK
+        return (self.latest if f > 0.0 else None), min(1.0, max(0.0, f))
+
+    # ---- report -----------------------------------------------------------------------------
+    def summary(self, address: str) -> dict[str, Any]:
+        return {
+            "robot_id": self.robot_id,
+            "address": address,
+            "commands": self.commands,
+            "missed_ticks": self.missed,
+            "timeouts": self.timeouts,
+            "stale": self.stale,
+            "send_errors": self.send_errors,
+            "final_status": self.status.name,
+            "link": self.link.stats.as_dict(),
+        }
+
+
+class FirmwareSet:
+    """Every robot's :class:`FirmwareEmulator` and one selector that waits on all their links.
+
+    ``open_link(robot_id)`` opens robot ``robot_id``'s link (robots 1..n); a link without a
+    file descriptor makes :meth:`pump` poll every link instead of waiting on the selector.
+    """
+
+    def __init__(self, n_robots: int, open_link: Callable[[int], Link]) -> None:
+        self.robots: list[FirmwareEmulator] = []
+        self._selector: selectors.BaseSelector | None = selectors.DefaultSelector()
+        self._polled = False
+        try:
+            for k in range(n_robots):
+                link = open_link(k + 1)
+                self.robots.append(FirmwareEmulator(k + 1, link))
+                fd = link.fileno()
+                if fd < 0:
+                    self._polled = True
+                else:
+                    self._selector.register(fd, selectors.EVENT_READ, k)
+        except BaseException:
+            self.close()
+            raise
+
+    def __getitem__(self, k: int) -> FirmwareEmulator:
+        return self.robots[k]
+
+    def __iter__(self) -> Iterator[FirmwareEmulator]:
+        return iter(self.robots)
+
+    def __len__(self) -> int:
+        return len(self.robots)
+
+    def pump(self, timeout_s: float, on_record: Callable[[int, Record], None]) -> None:
+        """Wait up to ``timeout_s`` for traffic on any link; hand each record to ``on_record(k, record)``."""
+        timeout_s = max(0.0, timeout_s)
+        ready: Iterable[int]
+        if self._selector is not None and not self._polled:
+            ready = [key.data for key, _ in self._selector.select(timeout_s)]
+        else:
+            ready = range(len(self.robots))
+            if timeout_s:
+                time.sleep(min(timeout_s, 0.001))
+        for k in ready:
+            r = self.robots[k]
+            try:
+                records = r.link.recv_all()
+            except LinkError as exc:
+                r.send_errors += 1
+                log.warning("robot %d: receive failed: %s", r.robot_id, exc)
+                continue
+            for record in records:
+                on_record(k, record)
+
+    def close(self) -> None:
+        for robot in self.robots:
+            with contextlib.suppress(Exception):
+                robot.link.close()
+        self.robots = []
+        if self._selector is not None:
+            with contextlib.suppress(Exception):
+                self._selector.close()
+            self._selector = None
+
+
+class CommandSnap:
+    """Command -> (v m/s, w rad/s) for the twin, snapped to the action table within link quantisation."""
+
+    def __init__(self, contract: Contract) -> None:
+        self._v = np.array([row[0] for row in contract.action_table], dtype=np.float64)
+        self._w = np.array([row[1] for row in contract.action_table], dtype=np.float64)
+
+    def __call__(self, cmd: WheelCommand) -> tuple[float, float]:
+        dv = np.abs(self._v - cmd.linear_mps)
+        dw = np.abs(self._w - cmd.angular_radps)
+        ok = (dv <= _SNAP_ABS_MPS + _SNAP_REL * np.abs(self._v)) & (dw <= _SNAP_ABS_RADPS + _SNAP_REL * np.abs(self._w))
+        if 0 <= cmd.action < len(ok) and ok[cmd.action]:
+            return float(self._v[cmd.action]), float(self._w[cmd.action])
+        if ok.any():
+            row = int(np.flatnonzero(ok)[0])
+            return float(self._v[row]), float(self._w[row])
+        return float(cmd.linear_mps), float(cmd.angular_radps)
