@@ -45,6 +45,8 @@ link addresses (--firmware-link, --neighbour-link):
                                    e.g. can:udp_multicast:{CAN_UDP_GROUP}:{SIL_PORT_BASE['can'] + 3} (the default for robot 3 with --link can)
   can:virtual:<channel>            python-can virtual bus (one process only; tests)
                                    e.g. can:virtual:swarm
+  memory:<channel>                 in-process channel (one process only; tests and tools)
+                                   e.g. memory:swarm
 
 defaults: without --firmware-link the runtime connects to a local SIL bridge:
   --link mavlink: mavlink:udpout:{SIL_HOST}:<port-base + robot id>   (port base {SIL_PORT_BASE['mavlink']})

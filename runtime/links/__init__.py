@@ -8,6 +8,7 @@ Address forms (scheme, then the transport's own part)::
     mavlink:udpin:0.0.0.0:14553           MAVLink 2 listening on a UDP port
     mavlink:udpout:127.0.0.1:14553        MAVLink 2 sending to a UDP peer
     mavlink:serial:/dev/ttyAMA0:115200    MAVLink 2 on a serial port
+    memory:swarm                          in-process channel "swarm" (one process: tests, tools)
 
 The registry maps a scheme to ``"module:Class"`` and imports the transport only
 when a link of that scheme is opened, so ``import runtime`` stays light.
@@ -47,6 +48,7 @@ __all__ = [
 TRANSPORTS: dict[str, str] = {
     "can": "runtime.links.can_link:CanLink",
     "mavlink": "runtime.links.mavlink_link:MavlinkLink",
+    "memory": "runtime.links.memory:MemoryLink",
 }
 
 

@@ -10,8 +10,8 @@ from runtime.errors import ConfigError, UnknownNameError
 from runtime.guard import REASON_ISOLATED, REASON_NONE, REASON_OBSTACLE, GuardConfig, SafetyGuard, parse_guard
 from runtime.loop import RobotRuntime, RuntimeConfig
 from runtime.messages import NeighbourState, SensorFrame, WheelCommand
-from tests.runtime.conftest import MemoryLink
 from tests.support.fakes import FakeClock
+from tests.support.links import LinkRecorder, memory_link
 
 ROBOT = 2
 TAU = CONTRACT_V1.tau_s
@@ -40,13 +40,13 @@ def _step(readings_m=NOTHING, neighbour_at=None) -> np.ndarray:
     return build_step_features(own, np.zeros((1, 3)), poses, reads, ages, np.array([Action.STOP]))
 
 
-def _runtime(policy, guard=GuardConfig()) -> tuple[RobotRuntime, MemoryLink]:
-    link = MemoryLink()
+def _runtime(policy, guard=GuardConfig()) -> tuple[RobotRuntime, LinkRecorder]:
+    link, recorder = memory_link(ROBOT)
     config = RuntimeConfig(ROBOT, lockstep=True, lockstep_timeout_s=0.01, guard=guard)
-    return RobotRuntime(config, policy, link, clock=FakeClock()), link
+    return RobotRuntime(config, policy, link, clock=FakeClock()), recorder
 
 
-def _drive(rt: RobotRuntime, link: MemoryLink, ticks: int, readings_m=NOTHING, neighbour=None) -> list[WheelCommand]:
+def _drive(rt: RobotRuntime, link: LinkRecorder, ticks: int, readings_m=NOTHING, neighbour=None) -> list[WheelCommand]:
     """Feed ``ticks`` SensorFrames (and a neighbour state each tick) and return the commands sent."""
     for seq in range(ticks):
         now = seq * TAU

@@ -1,8 +1,8 @@
 """The one link contract: every transport's pairs pass the same tests.
 
-Pairs come from ``tests.runtime.link_pairs_can.PAIRS`` and, when that module exists,
-``tests.runtime.link_pairs_mavlink.PAIRS`` (a missing module skips its part; a module
-that exists but fails to import is an error, not a skip).
+Pairs come from ``tests.runtime.link_pairs_can.PAIRS``, ``tests.runtime.link_pairs_memory.PAIRS``
+and, when that module exists, ``tests.runtime.link_pairs_mavlink.PAIRS`` (a missing module
+skips its part; a module that exists but fails to import is an error, not a skip).
 
 Records are compared field by field with ``sender.quantise(record)``: the sending
 link's documented quantisation (identity for a transport that carries every field
@@ -33,8 +33,10 @@ def _collect_pairs() -> tuple[dict[str, Callable[[], LinkPair]], list[str]]:
     pairs: dict[str, Callable[[], LinkPair]] = {}
     missing: list[str] = []
     from tests.runtime.link_pairs_can import PAIRS as can_pairs
+    from tests.runtime.link_pairs_memory import PAIRS as memory_pairs
 
     pairs.update(can_pairs)
+    pairs.update(memory_pairs)
     for name in OPTIONAL_PAIR_MODULES:
         try:
             module = importlib.import_module(name)

@@ -29,8 +29,8 @@ from runtime.errors import ConfigError
 from runtime.links import Link, open_link
 from runtime.loop import RobotRuntime, RuntimeConfig
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
-from tests.runtime.conftest import MemoryLink
 from tests.support.fakes import FakeClock
+from tests.support.links import LinkRecorder, memory_link
 
 ROBOT = 3
 TAU = CONTRACT_V1.tau_s
@@ -93,14 +93,15 @@ class Expected:
         return Expected(self.policy, copy.deepcopy(self.window), self.previous).step(fr, [], [])[0]
 
 
-def make_runtime(policy, clock=None, lockstep=False, **config) -> tuple[RobotRuntime, MemoryLink, io.StringIO]:
-    link = MemoryLink()
+def make_runtime(policy, clock=None, lockstep=False, **config) -> tuple[RobotRuntime, LinkRecorder, io.StringIO]:
+    """A hand-stepped runtime on a memory link; the recorder sees what it sends (``link.sent``)."""
+    link, recorder = memory_link(ROBOT)
     log = io.StringIO()
     rt = RobotRuntime(RuntimeConfig(ROBOT, lockstep=lockstep, **config), policy, link, tick_log=log, clock=clock or FakeClock())
-    return rt, link, log
+    return rt, recorder, log
 
 
-def commands(link: MemoryLink) -> list[WheelCommand]:
+def commands(link: LinkRecorder) -> list[WheelCommand]:
     return [r for r in link.sent if isinstance(r, WheelCommand)]
 
 
@@ -120,7 +121,7 @@ def test_config_failsafe_is_two_tau_of_the_contract():
 
 
 # ---- real-time loop, stepped by hand ---------------------------------------------------------
-def until_command(rt: RobotRuntime, link: MemoryLink, clock: FakeClock, limit_s: float = 1.0) -> list:
+def until_command(rt: RobotRuntime, link: LinkRecorder, clock: FakeClock, limit_s: float = 1.0) -> list:
     """Move the clock from deadline to deadline until the runtime sends a WheelCommand; what it sent."""
     start, end = len(link.sent), clock() + limit_s
     for _ in range(1000):
@@ -298,13 +299,13 @@ def test_tick_log_is_one_json_object_per_line_with_inputs_action_latency_and_lin
     assert tick["action"] == commands(link)[0].action and tick["latency_ms"] > 0
     assert tick["links"]["firmware"]["sent"] >= 2 and "malformed" in tick["links"]["firmware"]
     assert entries[1]["reason"] == "exit" and commands(link)[-1].action == -1
-    assert link.closed
+    assert rt.firmware_link.closed
 
 
 def test_with_a_neighbour_link_states_go_there_heartbeats_go_on_both_at_1_hz(onnx_policy):
     clock = FakeClock()
-    firmware, radio = MemoryLink("memory:firmware"), MemoryLink("memory:radio")
-    rt = RobotRuntime(RuntimeConfig(ROBOT), onnx_policy, firmware, radio, clock=clock)
+    (firmware_link, firmware), (radio_link, radio) = memory_link(ROBOT), memory_link(ROBOT, "neighbour")
+    rt = RobotRuntime(RuntimeConfig(ROBOT), onnx_policy, firmware_link, radio_link, clock=clock)
     rng = np.random.default_rng(15)
     start = clock()
     t = 0

@@ -3,6 +3,8 @@
 Modules (everything is also importable from ``tests.support`` itself):
 
 * :mod:`tests.support.fakes`      :class:`FakeClock`, a clock the test moves by hand;
+* :mod:`tests.support.links`      :func:`memory_link`: a ``memory:`` link and the
+  :class:`LinkRecorder` that sees what it sends;
 * :mod:`tests.support.network`    :func:`free_udp_port`, :func:`udp_port_is_free`;
 * :mod:`tests.support.policies`   the test policy: :func:`make_test_model` (seeded, untrained, exported
   like a shipped model), :func:`make_test_network`, :func:`export_test_network`;
@@ -17,6 +19,7 @@ Nothing here imports torch, pybullet or the simulator at import time.
 """
 
 from tests.support.fakes import FakeClock
+from tests.support.links import LinkRecorder, memory_link
 from tests.support.logs import parse_jsonl, read_jsonl
 from tests.support.network import ANY_INTERFACE, LOOPBACK, free_udp_port, udp_port_is_free
 from tests.support.policies import export_test_network, make_test_model, make_test_network
@@ -32,6 +35,8 @@ from tests.support.rig import Firmware, Rig, firmware, observe_sensor_frames
 
 __all__ = [
     "FakeClock",
+    "LinkRecorder",
+    "memory_link",
     "parse_jsonl",
     "read_jsonl",
     "ANY_INTERFACE",
