@@ -30,6 +30,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +40,7 @@ import torch
 from torch import nn
 
 import runtime
+from runtime.cli_args import EXIT_INTERNAL, command, command_parser, setup_logging
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_output, check_output_path
@@ -236,45 +238,35 @@ def check_parity(model: LoadedModel, onnx_path: Path, *, rollout: int = 8000, ra
     )
 
 
+@command("swarm-export")
 def main(argv: list[str] | None = None) -> int:
-    import sys
-
-    from runtime.cli_args import OneLineParser, UsageError, fail
-
-    parser = OneLineParser(
-        prog="swarm-export",
-        description="Export a trained model.pt to a self-describing ONNX policy and check parity with torch.",
+    parser = command_parser(
+        "swarm-export", "Export a trained model.pt to a self-describing ONNX policy and check parity with torch.",
     )
     parser.add_argument("model", type=Path, help="model.pt written by swarm-train")
     parser.add_argument("-o", "--output", type=Path, default=None, help="output .onnx (default: beside the model)")
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
     parser.add_argument("--check", action="store_true", help="only check an existing export against the model (no writing)")
     parser.add_argument("--windows", type=int, default=12000, help="parity windows (>= 10000 recommended)")
-    try:
-        args = parser.parse_args(argv)
-    except UsageError as exc:
-        return fail("swarm-export", str(exc))
-    logging.basicConfig(level=logging.WARNING, format="%(message)s")
-    try:
-        if not 7 <= args.opset <= 21:
-            raise ConfigError(f"--opset must be between 7 and 21; got {args.opset}")
-        model = load_model(args.model)
-        out = args.output if args.output is not None else args.model.with_suffix(".onnx")
-        if args.check:
-            if not out.exists():
-                raise ConfigError(f"--check: {out} does not exist; export first")
-        else:
-            check_output_path(out)
-            export_onnx(model, out, opset=args.opset)
-            print(f"wrote {out} (opset {args.opset}, task {model.task}, contract {CONTRACT_V1.fingerprint()})")
-        rollout = max(1, int(args.windows * 2 / 3))
-        report = check_parity(model, out, rollout=rollout, random=max(1, args.windows - rollout))
-    except SwarmError as exc:
-        return fail("swarm-export", str(exc))
+    args = parser.parse_args(argv)
+    setup_logging(args, default=logging.WARNING)
+    if not 7 <= args.opset <= 21:
+        raise ConfigError(f"--opset must be between 7 and 21; got {args.opset}")
+    model = load_model(args.model)
+    out = args.output if args.output is not None else args.model.with_suffix(".onnx")
+    if args.check:
+        if not out.exists():
+            raise ConfigError(f"--check: {out} does not exist; export first")
+    else:
+        check_output_path(out)
+        export_onnx(model, out, opset=args.opset)
+        print(f"wrote {out} (opset {args.opset}, task {model.task}, contract {CONTRACT_V1.fingerprint()})")
+    rollout = max(1, int(args.windows * 2 / 3))
+    report = check_parity(model, out, rollout=rollout, random=max(1, args.windows - rollout))
     print(report.text())
     if not report.ok:
         print("swarm-export: error: parity check FAILED", file=sys.stderr)
-        return 1
+        return EXIT_INTERNAL
     return 0
 
 

@@ -10,12 +10,11 @@ from __future__ import annotations
 import argparse
 import logging
 import signal
-import sys
 import threading
 from pathlib import Path
 from typing import Any, TextIO
 
-from runtime.cli_args import OneLineParser, UsageError, fail
+from runtime.cli_args import EXIT_INTERNAL, command, command_parser, fail, setup_logging
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
@@ -65,12 +64,8 @@ exit codes: 0 clean stop (SIGINT/SIGTERM/--max-ticks; stop sent first), 2 refuse
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = OneLineParser(
-        prog=PROG,
-        description="Run one robot's policy: SensorFrames in, WheelCommands out, neighbour states shared.",
-        epilog=EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = command_parser(PROG, "Run one robot's policy: SensorFrames in, WheelCommands out, neighbour states shared.",
+                       epilog=EPILOG)
     p.add_argument("--robot-id", type=int, required=True, metavar="N", help=f"this robot's id, 1..{MAX_ROBOT_ID}")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--task", default=None, help="use the policy shipped for this task (default: dispersion)")
@@ -92,13 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--guard", default="on", metavar="on|off",
                    help="safety guard: stop when no neighbour is heard within 1.5 m for 3 ticks or an obstacle "
                         "is closer than 2 cm ahead (default on; see docs/protocol.md)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     return p
-
-
-def _fail(message: str) -> int:
-    return fail(PROG, message)
 
 
 def _scheme(address: str) -> str:
@@ -140,13 +129,10 @@ def _open(address: str, robot_id: int, role: str, signing_key: Path | None) -> A
     return open_link(address, **options)
 
 
+@command(PROG)
 def main(argv: list[str] | None = None) -> int:
-    try:
-        args = _parser().parse_args(argv)
-    except UsageError as exc:
-        return _fail(str(exc))
-    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
-    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+    args = _parser().parse_args(argv)
+    setup_logging(args)
 
     from runtime.loop import RobotRuntime, RuntimeConfig
     from runtime.policy import load_policy_for
@@ -173,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         for link in links:
             link.close()
-        return _fail(str(exc))
+        return fail(PROG, str(exc))
 
     runtime = RobotRuntime(config, policy, links[0], links[1] if len(links) > 1 else None, tick_log=log_file)
     runtime.log.info(
@@ -190,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         runtime.run()
     except Exception:
         log.exception("the control loop failed")
-        return 1
+        return EXIT_INTERNAL
     finally:
         runtime.close()
         for sig, handler in previous.items():

@@ -1,7 +1,13 @@
 """The command-line conventions every ``swarm-*`` command shares, in one place.
 
-* a refused argument is ONE line on stderr, ``<prog>: error: <what was wrong and what is
-  valid>``, and exit code 2 (:class:`OneLineParser`, :func:`fail`);
+* exit codes: 0 done, 2 refused input (bad argument, unreadable file, a link that cannot be
+  opened, a model built for another contract), 1 internal error (a defect or a failed run);
+  130 interrupted;
+* a refusal or an error is ONE line on stderr, ``<prog>: error: <what was wrong and what is
+  valid>`` (:class:`OneLineParser`, :func:`fail`, :func:`command`);
+* every command takes ``--version``, ``-v/--verbose`` (debug logging, tracebacks) and
+  ``-q/--quiet`` (warnings and errors only, no progress output) (:func:`command_parser`), and
+  logs to stderr in one format (:func:`setup_logging`);
 * integer lists look like ``3-9``, ``4,6,8`` or ``1-5,20,50`` (:func:`parse_int_list`).
 
 Lives in ``runtime`` (the package every other one depends on) and imports nothing heavy.
@@ -10,12 +16,39 @@ Lives in ``runtime`` (the package every other one depends on) and imports nothin
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib.metadata
+import logging
 import sys
+from collections.abc import Callable
 from typing import NoReturn
 
-from runtime.errors import ConfigError
+from runtime.errors import ConfigError, SwarmError
 
-__all__ = ["UsageError", "OneLineParser", "fail", "parse_int_list"]
+__all__ = [
+    "EXIT_OK",
+    "EXIT_REFUSED",
+    "EXIT_INTERNAL",
+    "EXIT_INTERRUPTED",
+    "UsageError",
+    "OneLineParser",
+    "command",
+    "command_parser",
+    "fail",
+    "package_version",
+    "parse_int_list",
+    "setup_logging",
+]
+
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_REFUSED = 2
+EXIT_INTERRUPTED = 130
+
+#: the one log format of every command (stderr)
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+log = logging.getLogger("runtime.cli_args")
 
 
 class UsageError(Exception):
@@ -29,10 +62,71 @@ class OneLineParser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def fail(prog: str, message: str, code: int = 2) -> int:
-    """Print the one-line refusal and return the exit code."""
-    print(f"{prog}: error: {message}", file=sys.stderr)
+def fail(prog: str, message: str, code: int = EXIT_REFUSED) -> int:
+    """Print the one-line refusal (or error) and return the exit code."""
+    text = " ".join(str(message).split())  # one line, whatever the exception text held
+    print(f"{prog}: error: {text}", file=sys.stderr)
     return code
+
+
+def package_version() -> str:
+    """The installed swarm-deploy version (pyproject.toml is its one source)."""
+    try:
+        return importlib.metadata.version("swarm-deploy")
+    except importlib.metadata.PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown (not installed)"
+
+
+def command_parser(prog: str, description: str, *, epilog: str | None = None,
+                   quiet_help: str = "warnings and errors only") -> OneLineParser:
+    """A parser with the shared options: ``--version``, ``-v/--verbose``, ``-q/--quiet``."""
+    parser = OneLineParser(prog=prog, description=description, epilog=epilog,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"{prog} (swarm-deploy {package_version()})")
+    noise = parser.add_mutually_exclusive_group()
+    noise.add_argument("-v", "--verbose", action="store_true", help="debug logging and tracebacks")
+    noise.add_argument("-q", "--quiet", action="store_true", help=quiet_help)
+    return parser
+
+
+def setup_logging(args: argparse.Namespace, default: int = logging.INFO) -> None:
+    """Log to stderr in the one format; level from ``-v`` (debug) / ``-q`` (warning) / ``default``.
+
+    A command whose output is a report (``swarm-sil``, ``swarm-eval``) passes ``default=WARNING``
+    so progress chatter does not bury it; ``-v`` shows it.
+    """
+    level = logging.DEBUG if getattr(args, "verbose", False) else (
+        logging.WARNING if getattr(args, "quiet", False) else default
+    )
+    logging.basicConfig(level=level, format=LOG_FORMAT, stream=sys.stderr, force=True)
+
+
+def command(prog: str) -> Callable[[Callable[[list[str] | None], int]], Callable[[list[str] | None], int]]:
+    """Wrap a command's ``main(argv) -> exit code`` with the shared exit-code rules.
+
+    What the body does not handle itself: a :class:`UsageError` or a
+    :class:`~runtime.errors.SwarmError` is a refusal (2); Ctrl-C is 130; anything else is a
+    defect: one line naming the exception, exit 1, the traceback at debug level (``-v``).
+    """
+
+    def wrap(body: Callable[[list[str] | None], int]) -> Callable[[list[str] | None], int]:
+        @functools.wraps(body)
+        def main(argv: list[str] | None = None) -> int:
+            try:
+                return body(argv)
+            except (UsageError, SwarmError) as exc:
+                return fail(prog, str(exc))
+            except KeyboardInterrupt:
+                print(f"{prog}: interrupted", file=sys.stderr)
+                return EXIT_INTERRUPTED
+            except Exception as exc:  # a defect: say so in one line, keep the traceback for -v
+                log.debug("%s failed", prog, exc_info=True)
+                return fail(prog, f"internal error: {type(exc).__name__}: {exc} (run with -v for the traceback)",
+                            EXIT_INTERNAL)
+
+        return main
+
+    return wrap
 
 
 def parse_int_list(text: str, flag: str, *, minimum: int = 0) -> tuple[int, ...]:

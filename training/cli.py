@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
 import sys
 import time
 from pathlib import Path
 
-from runtime.cli_args import OneLineParser, UsageError, fail
+from runtime.cli_args import EXIT_INTERRUPTED, command, command_parser, fail, setup_logging
 from runtime.errors import SwarmError
 
 log = logging.getLogger("swarm")
 
 
+@command("swarm-train")
 def train_main(argv: list[str] | None = None) -> int:
-    parser = OneLineParser(
-        prog="swarm-train",
-        description="Train a swarm policy with the thesis' multi-stage Double DQN in the PyBullet twin.",
+    parser = command_parser(
+        "swarm-train", "Train a swarm policy with the thesis' multi-stage Double DQN in the PyBullet twin.",
+        quiet_help="warnings and errors only, no progress bars",
     )
     parser.add_argument("--task", help="dispersion, square_lattice, aggregation, chain (or a registered task)")
     parser.add_argument("--preset", default=None, help="committed preset: paper or fast (default fast)")
@@ -27,12 +27,8 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--force", action="store_true", help="overwrite a finished or different run in --out")
     parser.add_argument("--max-episodes", type=int, default=None, help="stop after this many episodes (checkpointed)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    try:
-        args = parser.parse_args(argv)
-    except UsageError as exc:
-        return fail("swarm-train", str(exc))
-    logging.basicConfig(level=logging.INFO if not args.quiet else logging.WARNING, format="%(message)s")
+    args = parser.parse_args(argv)
+    setup_logging(args)
     try:
         from training.config import load_config_file, load_preset
         from training.runner import Trainer
@@ -52,8 +48,8 @@ def train_main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         return fail("swarm-train", str(exc))
     except KeyboardInterrupt:
-        print("interrupted: continue with --resume", file=sys.stderr)
-        return 130
+        print("swarm-train: interrupted; continue with --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
     if model is None:
         print(f"stopped after --max-episodes; continue with: swarm-train --out {args.out} --task {config.task} --resume")
         return 0
@@ -75,14 +71,14 @@ ended above their start; run = runaway robots (ended > 2 m from every other robo
 """
 
 
+@command("swarm-eval")
 def eval_main(argv: list[str] | None = None) -> int:
     prog = "swarm-eval"
-    parser = OneLineParser(
-        prog=prog,
-        description="Evaluate a policy on the thesis protocol (random starts, greedy actions, until settled) "
-                    "over seeds, fault profiles and sizes, beside the rule baseline and the paper.",
-        epilog=EVAL_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    parser = command_parser(
+        prog,
+        "Evaluate a policy on the thesis protocol (random starts, greedy actions, until settled) "
+        "over seeds, fault profiles and sizes, beside the rule baseline and the paper.",
+        epilog=EVAL_EPILOG, quiet_help="warnings and errors only, no progress bar",
     )
     parser.add_argument("--model", required=True,
                         help="model.pt (swarm-train), model.onnx (swarm-export) or a rule: rule:dispersion, rule:chain, ...")
@@ -100,12 +96,8 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, default=None, help="step limit per test (default max(1000, 60 n))")
     parser.add_argument("--jobs", type=int, default=1, help="processes to spread the tests over (default 1)")
     parser.add_argument("--figures", type=Path, default=None, help="folder for top-view figures of the first seed's tests")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    try:
-        args = parser.parse_args(argv)
-    except UsageError as exc:
-        return fail(prog, str(exc))
-    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    args = parser.parse_args(argv)
+    setup_logging(args, default=logging.WARNING)
     try:
         from runtime.cli_args import parse_int_list
         from runtime.files import check_output_path

@@ -156,6 +156,10 @@ class Bridge:
     def tick(self) -> int:
         return self._tick
 
+    @property
+    def fault_profile(self) -> FaultProfile:
+        return self._profile
+
     # ---- running -------------------------------------------------------------------------------
     def run(self, on_tick: OnTick = None) -> dict[str, Any]:
         """Run the episode; returns the summary (:meth:`summary`)."""

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from runtime.cli_args import OneLineParser, UsageError, fail
+from runtime.cli_args import command, command_parser, fail, setup_logging
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import GUARD_CHOICES
 from runtime.protocol import SIL_PORT_BASE
@@ -55,20 +55,15 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="lockstep: wait this long for each robot's answers before it holds still (default 2)")
     p.add_argument("--join-timeout-s", type=float, default=None, metavar="S",
                    help="wait this long before tick 0 for every robot to be heard (swarm-sim 60, swarm-sil 120)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-
-
-def _logging(verbose: bool, quiet: bool = False) -> None:
-    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
-    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
 
 
 # ---- swarm-sim ---------------------------------------------------------------------------------
 def _sim_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(
-        prog="swarm-sim",
-        description="Run the twin and the firmware side of every robot's link (the SIL bridge); "
-                    "start one swarm-runtime per robot against it (or use swarm-sil, which does both).",
+    p = command_parser(
+        "swarm-sim",
+        "Run the twin and the firmware side of every robot's link (the SIL bridge); "
+        "start one swarm-runtime per robot against it (or use swarm-sil, which does both).",
+        quiet_help="warnings and errors only, no line per tick",
     )
     _common(p)
     mode = p.add_mutually_exclusive_group()
@@ -80,17 +75,14 @@ def _sim_parser() -> argparse.ArgumentParser:
     p.add_argument("--tick-log", type=Path, metavar="FILE", help="JSON lines: ready, one per tick, end (for supervisors)")
     p.add_argument("--no-relay", action="store_true",
                    help="the runtimes have a neighbour link of their own: relay nothing (real time only)")
-    p.add_argument("-q", "--quiet", action="store_true", help="no line per tick")
     return p
 
 
+@command("swarm-sim")
 def sim_main(argv: list[str] | None = None) -> int:
     prog = "swarm-sim"
-    try:
-        args = _sim_parser().parse_args(argv)
-    except UsageError as exc:
-        return fail(prog, str(exc))
-    _logging(args.verbose, args.quiet)
+    args = _sim_parser().parse_args(argv)
+    setup_logging(args)
     from runtime.files import check_output_path
     from runtime.links.mavlink_codec import load_signing_key
     from sim_bridge.sil.bridge import Bridge, BridgeConfig, TickReport, write_summary
@@ -138,7 +130,7 @@ def sim_main(argv: list[str] | None = None) -> int:
         emit({"event": "ready", "link": config.plan.describe(), "ports": config.plan.ports(config.n_robots)})
         if not args.quiet:
             print(f"swarm-sim: {config.task}, {config.n_robots} robots, {config.plan.describe()}, "
-                  f"{'lockstep' if config.lockstep else 'real time'}, faults {bridge._profile.name}; waiting for robots",
+                  f"{'lockstep' if config.lockstep else 'real time'}, faults {bridge.fault_profile.name}; waiting for robots",
                   flush=True)
         summary = bridge.run(on_tick)
         write_summary(args.json, summary)
@@ -162,10 +154,11 @@ def sim_main(argv: list[str] | None = None) -> int:
 
 # ---- swarm-sil ---------------------------------------------------------------------------------
 def _sil_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(
-        prog="swarm-sil",
-        description="Software in the loop: the bridge and one swarm-runtime process per robot on this "
-                    "machine, real sockets; prints the episode's figures and writes the trajectory figure.",
+    p = command_parser(
+        "swarm-sil",
+        "Software in the loop: the bridge and one swarm-runtime process per robot on this "
+        "machine, real sockets; prints the episode's figures and writes the trajectory figure.",
+        quiet_help="errors only (the report is still printed)",
     )
     p.add_argument("--task", default="dispersion", help="dispersion (default), square_lattice, aggregation or chain")
     p.add_argument("--robots", type=int, default=7, metavar="N", help="swarm size (default 7)")
@@ -198,17 +191,14 @@ def _sil_parser() -> argparse.ArgumentParser:
                         "instead of through the bridge's radio; real time, no message faults")
     p.add_argument("--timeout-s", type=float, default=None, metavar="S", help="wall-clock limit of the whole run")
     p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep every process's logs in DIR")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return p
 
 
+@command("swarm-sil")
 def sil_main(argv: list[str] | None = None) -> int:
     prog = "swarm-sil"
-    try:
-        args = _sil_parser().parse_args(argv)
-    except UsageError as exc:
-        return fail(prog, str(exc))
-    _logging(args.verbose, quiet=not args.verbose)
+    args = _sil_parser().parse_args(argv)
+    setup_logging(args, default=logging.WARNING)
     from sim_bridge.sil.launcher import SilConfig, SilError, SilRun, format_report, run_sil
 
     try:
