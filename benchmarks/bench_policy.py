@@ -8,8 +8,9 @@ step, and the goal from issue 5 (<= 30 us p50, <= 300 us p99 for the whole step)
 throughput at batch 256 (windows/s) for both.
 
 The model is ``--model FILE.onnx`` with its torch twin unknown, so by default the benchmark
-builds the thesis' LSTM Q-network with seeded random weights and exports it with
-``export.onnx_export.export_onnx`` (latency does not depend on the weights).  With
+builds the test policy of :mod:`tests.support.policies` (the thesis' LSTM Q-network with
+seeded random weights, exported like a shipped model; latency does not depend on the
+weights).  The runtime loop's tick runs on a ``memory:`` link nobody listens on.  With
 ``--model`` only the ONNX side runs.
 
 Usage::
@@ -23,41 +24,28 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import tempfile
 import time
-import warnings
+import uuid
 from pathlib import Path
 
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from runtime.contract import CONTRACT_V1, ObservationWindow, build_step_features, readings_from_distances
-from runtime.links.base import Link
-from runtime.loop import RobotRuntime, RuntimeConfig
-from runtime.messages import NeighbourState, SensorFrame
-from runtime.policy import OnnxPolicy
+import numpy as np  # noqa: E402
+
+from runtime.contract import CONTRACT_V1, ObservationWindow, build_step_features, readings_from_distances  # noqa: E402
+from runtime.links import open_link  # noqa: E402
+from runtime.loop import RobotRuntime, RuntimeConfig  # noqa: E402
+from runtime.messages import NeighbourState, SensorFrame  # noqa: E402
+from runtime.policy import OnnxPolicy  # noqa: E402
+from tests.support.policies import export_test_network, make_test_network  # noqa: E402
 
 GOAL_P50_US = 30.0
 GOAL_P99_US = 300.0
 NEIGHBOURS = 6
-
-
-def make_network(seed: int = 9):
-    import torch
-
-    from training.modules import LSTMQNetwork, QNetworkConfig
-
-    return LSTMQNetwork(QNetworkConfig(), generator=torch.Generator().manual_seed(seed)).eval()
-
-
-def export(network, path: Path) -> Path:
-    from export.onnx_export import export_onnx
-    from training.model_io import LoadedModel
-
-    loaded = LoadedModel(path=path.with_suffix(".pt"), task="dispersion", preset="bench", seed=0, network=network,
-                         config={}, contract=CONTRACT_V1.to_dict(), metrics_summary={}, raw={})
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return export_onnx(loaded, path)
+#: seed of the benchmark's test policy (latency does not depend on the weights)
+MODEL_SEED = 9
 
 
 def step_inputs(steps: int, seed: int = 0) -> list[tuple[np.ndarray, ...]]:
@@ -112,20 +100,12 @@ def time_batched_path(inputs) -> np.ndarray:
     return out
 
 
-class NullLink(Link):
-    """A link that sends nowhere (the step's own cost, without a socket)."""
-
-    def _send_record(self, record) -> None:
-        pass
-
-    def _recv_record(self, timeout_s):
-        return None
-
-
 def time_runtime_steps(policy, steps: int, seed: int = 2) -> np.ndarray:
     """``RobotRuntime.step`` on SensorFrame records with 6 neighbour states held: the loop's whole tick."""
     rng = np.random.default_rng(seed)
-    rt = RobotRuntime(RuntimeConfig(1), policy, NullLink("null:"))
+    # a memory link nobody else listens on: the step's own cost, without a socket
+    link = open_link(f"memory:bench-{uuid.uuid4().hex}", robot_id=1)
+    rt = RobotRuntime(RuntimeConfig(1), policy, link)
     for k in range(NEIGHBOURS):
         rt.handle(NeighbourState(k + 2, 10, 2.0, (rng.uniform(-1, 1), rng.uniform(-1, 1), 0.3),
                                  tuple(rng.uniform(0.0, 0.7, 8))), 0.0)
@@ -137,6 +117,7 @@ def time_runtime_steps(policy, steps: int, seed: int = 2) -> np.ndarray:
         t0 = clock()
         rt.step(fr, now_s=0.0)
         out[i] = clock() - t0
+    link.close()
     return out
 
 
@@ -168,8 +149,8 @@ def main(argv: list[str] | None = None) -> int:
 
         torch.set_num_threads(1)
         torch.set_num_interop_threads(1)
-        network = make_network()
-        model_path = export(network, Path(tempfile.mkdtemp()) / "bench.onnx")
+        network = make_test_network(MODEL_SEED)
+        model_path = export_test_network(network, Path(tempfile.mkdtemp()) / "bench.onnx", seed=MODEL_SEED)
     else:
         model_path = args.model
     policy = OnnxPolicy(model_path, threads=1)
@@ -203,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     time_runtime_steps(policy, 1000)
     p50r, p99r, meanr = percentiles(time_runtime_steps(policy, args.steps))
     print(f"{'runtime loop':13s} {'whole tick':12s} {p50r:8.1f} {p99r:8.1f} {meanr:8.1f}"
-          "   (RobotRuntime.step: records in, NeighbourState + WheelCommand out, null link)")
+          "   (RobotRuntime.step: records in, NeighbourState + WheelCommand out, memory link)")
     p50, p99, _ = percentiles(results["onnxruntime"][0]["whole step"])
     verdict = "met" if p50 <= GOAL_P50_US and p99 <= GOAL_P99_US else "NOT met"
     print(f"goal (whole step, onnxruntime): p50 <= {GOAL_P50_US:.0f} us and p99 <= {GOAL_P99_US:.0f} us: {verdict} "

@@ -141,7 +141,7 @@ class MemoryLink(Link):
 
     # ---- hooks -----------------------------------------------------------------------------
     def _send_record(self, record: Record) -> None:
-        header = can_codec.header_for(record, source=self.robot_id)
+        header = can_codec.header_for(record, source=self.robot_id)  # also refuses what is no record
         with self._send_lock:
             corrupt = self._corrupt_next > 0
             lose = not corrupt and self._lose_next > 0
