@@ -3,9 +3,7 @@
 :class:`SilRun` starts the bridge (``python -m sim_bridge.sil.cli`` = ``swarm-sim``) and one
 ``swarm-runtime`` process per robot (``python -m runtime.cli``), each robot's runtime on
 its own firmware link (MAVLink UDP or a CAN bus of its own), runs one episode, stops
-everything and reads the results back: the bridge's JSON summary (D_T, collisions,
-trajectory, radio, link counters at the bridge) and each runtime's ``--log`` JSONL
-(control-step latency, deadline misses, link counters at the robot).
+everything and reads the results back into a :class:`sim_bridge.sil.report.SilReport`.
 
 Before any process starts, :func:`preflight` refuses (one-line :class:`SwarmError`):
 a robot count the task or the twin cannot use, an unknown task or fault profile, a link
@@ -13,12 +11,10 @@ the machine lacks (each robot's bus or port is opened once and closed), a UDP po
 use, a model that does not load or whose contract differs from this runtime's, a
 signing key on a link that cannot sign, an output folder that does not exist.
 
-No orphans.  Every child gets its own process group (``start_new_session``: a Ctrl-C
-in the terminal reaches only ``swarm-sil``, which then stops the children in order),
-and on Linux ``PR_SET_PDEATHSIG`` so the kernel kills it if ``swarm-sil`` itself dies
-uncatchably (SIGKILL).  Stopping is SIGTERM to each group (the runtime sends its
-firmware a stop, the bridge writes its summary), a grace period, then SIGKILL; every
-child is reaped.  An ``atexit`` hook stops runs still open when the interpreter exits.
+No orphans (see :mod:`sim_bridge.sil.processes`): every child leads its own process group
+and dies with ``swarm-sil``; stopping is SIGTERM (the runtime sends its firmware a stop, the
+bridge writes its summary), a grace period, then SIGKILL, and every child is reaped.  An
+``atexit`` hook stops runs still open when the interpreter exits.
 A crashed runtime does not stop the episode (its robot holds still, as a robot whose
 computer died would); it is reported and makes the run fail.  A crashed bridge stops
 the run at once.  A wall-clock limit (``timeout_s``) kills everything.
@@ -33,14 +29,10 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import ctypes
 import json
 import logging
-import math
-import os
 import signal
 import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -48,7 +40,7 @@ import time
 import uuid
 import weakref
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -56,9 +48,20 @@ import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
-from runtime.files import atomic_output, atomic_write_text, check_output_path
+from runtime.files import atomic_write_text, check_output_path
 from runtime.links import LinkError, open_link
 from sim_bridge.sil.bridge import BridgeConfig, LinkPlan
+from sim_bridge.sil.processes import GRACE_S, RUN_TAG_ENV, Child, ChildProcesses
+from sim_bridge.sil.report import (
+    JsonlFollower,
+    RobotReport,
+    SilReport,
+    collect_robot_reports,
+    format_report,
+    read_bridge_summary,
+    read_jsonl,
+    trajectory_figure,
+)
 from sim_bridge.world.faults import load_fault_profile
 
 __all__ = [
@@ -77,11 +80,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: every child of a run carries this variable (the run's id), so leaks can be found
-RUN_TAG_ENV = "SWARM_SIL_RUN"
-_GRACE_S = 3.0
 _READY_TIMEOUT_S = 60.0
 _POLL_S = 0.05
+# after its "end" record the bridge still writes its summary and closes its links
+_SUMMARY_WAIT_S = 30.0
 
 
 class SilError(SwarmError):
@@ -233,236 +235,7 @@ def free_port_base(n_robots: int, *, low: int = 20000, high: int = 60000, attemp
     raise LinkError(f"no free block of {n_robots} UDP ports found in {low}..{high}")
 
 
-# ---- reports ---------------------------------------------------------------------------------------
-@dataclass
-class RobotReport:
-    """One robot in the SIL report."""
-
-    robot_id: int
-    ticks: int = 0  # policy steps its runtime(s) took
-    latency_ms_p50: float = math.nan  # control step: features -> policy -> command sent
-    latency_ms_p99: float = math.nan
-    response_ms_p50: float = math.nan  # trigger (frame / marker / timer) -> command sent
-    response_ms_p99: float = math.nan
-    deadline_misses: int = 0
-    failsafe_entries: int = 0
-    lockstep_timeouts: int = 0
-    guard_stops: int = 0  # policy actions the runtime's safety guard turned into stop
-    commands_at_bridge: int = 0
-    missed_ticks: int = 0  # ticks its wheels did not follow a command
-    down_sent: int = 0  # bridge -> runtime records
-    down_lost: int = 0
-    up_sent: int = 0  # runtime -> bridge records
-    up_lost: int = 0
-    dropped: int = 0  # sequence gaps both ends detected
-    malformed: int = 0
-    rejected: int = 0
-    processes: int = 0
-    events: list[str] = field(default_factory=list)
-
-
-@dataclass
-class SilReport:
-    """What ``swarm-sil`` prints and writes (``to_dict`` for ``--json``)."""
-
-    config: dict[str, Any]
-    summary: dict[str, Any]  # the bridge's (per tick arrays included)
-    robots: list[RobotReport]
-    crashed: list[str]
-    wall_s: float
-    figure: str | None = None
-
-    @property
-    def ok(self) -> bool:
-        return not self.crashed and self.summary.get("end_reason") in ("settled", "step_limit")
-
-    def to_dict(self, *, per_tick: bool = True) -> dict[str, Any]:
-        s = self.summary
-        keep = {k: v for k, v in s.items() if per_tick or k not in ("trajectory", "actions", "dt_total", "answered")}
-        return {
-            "kind": "swarm-sil report",
-            "ok": self.ok,
-            "config": self.config,
-            "task": s.get("task"),
-            "n_robots": s.get("n_robots"),
-            "mode": s.get("mode"),
-            "link": s.get("link"),
-            "faults": s.get("faults"),
-            "seed": s.get("seed"),
-            "steps": s.get("steps"),
-            "steps_to_end": s.get("steps_to_end"),
-            "settled": s.get("settled"),
-            "end_reason": s.get("end_reason"),
-            "initial_dt_per_robot": s.get("initial_dt_per_robot"),
-            "final_dt_per_robot": s.get("final_dt_per_robot"),
-            "collisions": s.get("collisions"),
-            "deadline_misses": sum(r.deadline_misses for r in self.robots),
-            "wall_s": self.wall_s,
-            "crashed": self.crashed,
-            "figure": self.figure,
-            "robots": [r.__dict__ for r in self.robots],
-            "radio": s.get("radio"),
-            "bridge": keep,
-        }
-
-
-def _percentile(values: list[float], q: float) -> float:
-    return float(np.percentile(values, q)) if values else math.nan
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    out: list[dict[str, Any]] = []
-    if not path.exists():
-        return out
-    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
-        with contextlib.suppress(json.JSONDecodeError):
-            out.append(json.loads(line))
-    return out
-
-
-def _robot_report(robot_id: int, logs: list[Path], bridge_robot: dict[str, Any] | None, events: list[str]) -> RobotReport:
-    rep = RobotReport(robot_id, events=list(events))
-    latency: list[float] = []
-    response: list[float] = []
-    runtime_sent = runtime_received = 0
-    for path in logs:
-        lines = _read_jsonl(path)
-        if not lines:
-            continue
-        rep.processes += 1
-        for line in lines:
-            if line.get("event") == "tick":
-                if isinstance(line.get("latency_ms"), (int, float)):
-                    latency.append(float(line["latency_ms"]))
-                if isinstance(line.get("response_ms"), (int, float)):
-                    response.append(float(line["response_ms"]))
-        # commands after the last frame (holds, failsafe and exit stops) went to a bridge that had finished
-        last_tick = max((i for i, line in enumerate(lines) if line.get("event") == "tick"), default=-1)
-        runtime_sent -= sum(1 for line in lines[last_tick + 1:] if line.get("event") in ("hold", "stop"))
-        last = lines[-1]
-        stats = last.get("stats", {})
-        rep.ticks += int(stats.get("ticks", 0))
-        rep.deadline_misses += int(stats.get("deadline_misses", 0))
-        rep.failsafe_entries += int(stats.get("failsafe_entries", 0))
-        rep.lockstep_timeouts += int(stats.get("lockstep_timeouts", 0))
-        rep.guard_stops += int(stats.get("guard_isolated", 0)) + int(stats.get("guard_obstacle", 0))
-        fw = last.get("links", {}).get("firmware", {})
-        runtime_sent += int(fw.get("sent", 0))
-        runtime_received += int(fw.get("received", 0))
-        rep.dropped += int(fw.get("dropped", 0))
-        rep.malformed += int(fw.get("malformed", 0))
-        rep.rejected += int(fw.get("rejected", 0))
-    rep.latency_ms_p50, rep.latency_ms_p99 = _percentile(latency, 50), _percentile(latency, 99)
-    rep.response_ms_p50, rep.response_ms_p99 = _percentile(response, 50), _percentile(response, 99)
-    if bridge_robot is not None:
-        link = bridge_robot.get("link", {})
-        rep.commands_at_bridge = int(bridge_robot.get("commands", 0))
-        rep.missed_ticks = int(bridge_robot.get("missed_ticks", 0))
-        rep.down_sent = int(link.get("sent", 0))
-        rep.down_lost = max(0, rep.down_sent - runtime_received)
-        rep.up_sent = runtime_sent
-        rep.up_lost = max(0, runtime_sent - int(link.get("received", 0)))
-        rep.dropped += int(link.get("dropped", 0))
-        rep.malformed += int(link.get("malformed", 0))
-        rep.rejected += int(link.get("rejected", 0))
-    return rep
-
-
-def _fmt(value: float, digits: int = 2) -> str:
-    return "-" if value is None or (isinstance(value, float) and not math.isfinite(value)) else f"{value:.{digits}f}"
-
-
-def format_report(report: SilReport) -> str:
-    """The table ``swarm-sil`` prints."""
-    s = report.summary
-    mode = "lockstep" if s.get("mode") == "lockstep" else "real time"
-    end = "settled" if s.get("settled") else str(s.get("end_reason"))
-    lines = [
-        f"swarm-sil: {s.get('task')}, {s.get('n_robots')} robots, {s.get('link')}, {mode}, faults {s.get('faults')}, "
-        f"seed {s.get('seed')}",
-        f"  D_T/n {_fmt(s.get('initial_dt_per_robot'))} -> {_fmt(s.get('final_dt_per_robot'))}   "
-        f"collisions {s.get('collisions')}   steps {s.get('steps_to_end')} ({end}, {s.get('steps')} ticks run)   "
-        f"wall {report.wall_s:.1f} s   bridge overruns {s.get('overruns', 0)}",
-    ]
-    head = (
-        f"  {'robot':>5} {'ticks':>5} | {'step ms p50':>11} {'p99':>6} | {'resp ms p50':>11} {'p99':>6} | "
-        f"{'misses':>6} {'guard':>5} | {'down sent':>9} {'lost':>5} | {'up sent':>7} {'lost':>5} | {'gaps':>4} {'bad':>3} {'rej':>4} | events"
-    )
-    lines += [head, "  " + "-" * (len(head) - 2)]
-    for r in report.robots:
-        lines.append(
-            f"  {r.robot_id:>5} {r.ticks:>5} | {_fmt(r.latency_ms_p50, 3):>11} {_fmt(r.latency_ms_p99, 3):>6} | "
-            f"{_fmt(r.response_ms_p50, 1):>11} {_fmt(r.response_ms_p99, 1):>6} | {r.deadline_misses:>6} {r.guard_stops:>5} | "
-            f"{r.down_sent:>9} {r.down_lost:>5} | {r.up_sent:>7} {r.up_lost:>5} | {r.dropped:>4} {r.malformed:>3} "
-            f"{r.rejected:>4} | {', '.join(r.events) or '-'}"
-        )
-    radio = s.get("radio") or {}
-    if radio:
-        lines.append(
-            f"  radio (bridge relay): {radio.get('offered', 0)} offered, {radio.get('delivered', 0)} delivered, "
-            f"{radio.get('lost', 0)} lost to faults ({100.0 * radio.get('loss_fraction', 0.0):.1f}%), "
-            f"{radio.get('held', 0)} held for latency, {radio.get('relayed', 0)} sent"
-        )
-    if report.crashed:
-        lines.append("  CRASHED: " + "; ".join(report.crashed))
-    if report.figure:
-        lines.append(f"  figure: {report.figure}")
-    return "\n".join(lines)
-
-
-def trajectory_figure(summary: dict[str, Any], path: str | Path, *, title: str | None = None) -> Path:
-    """Top view of every robot's path (start: open circle, end: body and heading) beside D_T/n per tick."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle
-
-    traj = np.asarray(summary["trajectory"], dtype=np.float64)  # [T+1, n, 3]
-    n = traj.shape[1]
-    radius = CONTRACT_V1.body_diameter_m / 2.0
-    fig, (ax, ax_dt) = plt.subplots(1, 2, figsize=(10.5, 4.8), gridspec_kw={"width_ratios": [1.25, 1.0]})
-    colours = plt.get_cmap("tab10" if n <= 10 else "viridis")
-    for i in range(n):
-        c = colours(i % 10) if n <= 10 else colours(i / max(1, n - 1))
-        ax.plot(traj[:, i, 0], traj[:, i, 1], lw=0.9, color=c, alpha=0.8)
-        x0, y0 = traj[0, i, :2]
-        ax.add_patch(Circle((x0, y0), radius, facecolor="none", edgecolor=c, lw=0.8, ls="--"))
-        x, y, yaw = traj[-1, i]
-        ax.add_patch(Circle((x, y), radius, facecolor=c, edgecolor="black", lw=0.6))
-        ax.plot([x, x + 1.3 * radius * math.cos(yaw)], [y, y + 1.3 * radius * math.sin(yaw)], color="black", lw=1.0)
-        if n <= 20:
-            ax.annotate(str(i + 1), (x, y), ha="center", va="center", fontsize=6, color="white")
-    lo = traj[:, :, :2].min(axis=(0, 1)) - 2 * radius
-    hi = traj[:, :, :2].max(axis=(0, 1)) + 2 * radius
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("top view: start (dashed) -> end", fontsize=9)
-    dt = np.asarray([summary["initial_dt_per_robot"] * n, *summary["dt_total"]], dtype=np.float64) / n
-    ax_dt.plot(np.arange(len(dt)), dt, color="black", lw=1.2)
-    ax_dt.set_xlabel("tick")
-    ax_dt.set_ylabel("D_T / n")
-    ax_dt.set_title("discrepancy per robot", fontsize=9)
-    ax_dt.grid(alpha=0.3)
-    mode = "lockstep" if summary.get("mode") == "lockstep" else "real time"
-    fig.suptitle(
-        title
-        or f"swarm-sil {summary.get('task')}, n={n}, {summary.get('link')}, {mode}, faults {summary.get('faults')}: "
-        f"D_T/n {summary['initial_dt_per_robot']:.1f} -> {summary['final_dt_per_robot']:.2f}, "
-        f"collisions {summary.get('collisions')}",
-        fontsize=10,
-    )
-    fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110)
-    plt.close(fig)
-    return Path(path)
-
-
-# ---- processes -------------------------------------------------------------------------------------
+# ---- the run -------------------------------------------------------------------------------------
 _LIVE_RUNS: "weakref.WeakSet[SilRun]" = weakref.WeakSet()
 
 
@@ -471,33 +244,6 @@ def _stop_live_runs() -> None:
     for run in list(_LIVE_RUNS):
         with contextlib.suppress(Exception):
             run.stop()
-
-
-def _death_signal_hook() -> Callable[[], None] | None:
-    """A ``preexec_fn`` that makes the kernel SIGKILL the child when this process dies (Linux)."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    parent = os.getpid()
-
-    def hook() -> None:
-        prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # the parent died before the line above
-            os._exit(1)
-
-    return hook
-
-
-@dataclass
-class _Child:
-    name: str
-    robot_id: int | None
-    proc: subprocess.Popen
-    log_path: Path
-    expected_exit: bool = False
 
 
 class SilRun:
@@ -513,19 +259,18 @@ class SilRun:
         self.contract = contract
         self.run_id = uuid.uuid4().hex[:12]
         self._checked: _Checked | None = None
-        self._bridge: _Child | None = None
-        self._runtimes: dict[int, _Child] = {}
-        self._all: list[_Child] = []
+        self._children = ChildProcesses(self.run_id)
+        self._bridge: Child | None = None
+        self._runtimes: dict[int, Child] = {}
         self._restarts: dict[int, int] = {}
         self._events: dict[int, list[str]] = {}
         self._crashed: list[str] = []
         self._tick = 0
-        self._tick_log: Any = None
+        self._tick_log: JsonlFollower | None = None
         self._stopped = False
         self._interrupted = threading.Event()
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
         self.work_dir: Path | None = None
-        self._hook = _death_signal_hook()
         self._started_s = 0.0
 
     # ---- lifetime ------------------------------------------------------------------------------
@@ -535,11 +280,6 @@ class SilRun:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-    @property
-    def pids(self) -> list[int]:
-        """Every process id this run started (finished ones included)."""
-        return [c.proc.pid for c in self._all]
 
     @property
     def ports(self) -> list[int]:
@@ -579,26 +319,6 @@ class SilRun:
             self.stop()
             raise
 
-    def _env(self) -> dict[str, str]:
-        env = dict(os.environ)
-        env[RUN_TAG_ENV] = self.run_id
-        env["PYTHONUNBUFFERED"] = "1"
-        # one thread each: N processes share two cores; library thread pools would fight
-        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-            env.setdefault(var, "1")
-        return env
-
-    def _spawn(self, name: str, robot_id: int | None, argv: list[str], log_path: Path) -> _Child:
-        with open(log_path, "ab") as out:
-            proc = subprocess.Popen(
-                argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT, env=self._env(),
-                start_new_session=True, close_fds=True, preexec_fn=self._hook,
-            )
-        child = _Child(name, robot_id, proc, log_path)
-        self._all.append(child)
-        log.debug("started %s (pid %d): %s", name, proc.pid, " ".join(argv))
-        return child
-
     def _start_bridge(self) -> None:
         checked = self._checked
         assert checked is not None and self.work_dir is not None
@@ -624,7 +344,7 @@ class SilRun:
             argv.append("--no-relay")
         for robot_id, tick in cfg.cut_links:
             argv += ["--cut-link", f"{robot_id}@{tick}"]
-        self._bridge = self._spawn("bridge", None, argv, self.work_dir / "bridge.log")
+        self._bridge = self._children.spawn("bridge", None, argv, self.work_dir / "bridge.log")
 
     def _wait_ready(self) -> None:
         assert self.work_dir is not None and self._bridge is not None
@@ -634,21 +354,21 @@ class SilRun:
             if self._interrupted.is_set():
                 raise KeyboardInterrupt
             if path.exists():
-                for line in _read_jsonl(path):
+                for line in read_jsonl(path):
                     if line.get("event") == "ready":
                         return
             if self._bridge.proc.poll() is not None:
                 raise SilError(f"the bridge exited with code {self._bridge.proc.returncode} before it was ready: "
-                               f"{self._tail(self._bridge.log_path)}")
+                               f"{self._bridge.tail()}")
             time.sleep(_POLL_S)
-        raise SilError(f"the bridge was not ready within {_READY_TIMEOUT_S:.0f} s: {self._tail(self._bridge.log_path)}")
+        raise SilError(f"the bridge was not ready within {_READY_TIMEOUT_S:.0f} s: {self._bridge.tail()}")
 
     def start_runtime(self, robot_id: int) -> None:
         """Start (or restart) robot ``robot_id``'s runtime process."""
         checked = self._checked
         assert checked is not None and self.work_dir is not None
         old = self._runtimes.get(robot_id)
-        if old is not None and old.proc.poll() is None:
+        if old is not None and old.running:
             raise SilError(f"robot {robot_id}'s runtime is still running (pid {old.proc.pid})")
         cfg = self.config
         count = self._restarts.get(robot_id, 0)
@@ -668,7 +388,7 @@ class SilRun:
         argv += ["--guard", "on" if cfg.guard else "off"]
         if not cfg.runtime_log:
             del argv[argv.index("--log"): argv.index("--log") + 2]
-        self._runtimes[robot_id] = self._spawn(
+        self._runtimes[robot_id] = self._children.spawn(
             f"runtime {robot_id}", robot_id, argv, self.work_dir / f"robot{robot_id}{suffix}.out"
         )
         if old is not None:
@@ -677,12 +397,11 @@ class SilRun:
     def kill_runtime(self, robot_id: int, sig: int = signal.SIGKILL) -> None:
         """Kill robot ``robot_id``'s runtime (fault injection); it is not reported as a crash."""
         child = self._runtimes.get(robot_id)
-        if child is None or child.proc.poll() is not None:
+        if child is None or not child.running:
             return
         child.expected_exit = True
-        _signal_group(child.proc, sig)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            child.proc.wait(_GRACE_S)
+        child.signal(sig)
+        child.wait(GRACE_S)
         self._restarts[robot_id] = self._restarts.get(robot_id, 0) + 1
         self._event(robot_id, f"killed at tick {self._tick}")
 
@@ -695,25 +414,7 @@ class SilRun:
         if self._stopped:
             return
         self._stopped = True
-        children = [c for c in self._all if c.proc.poll() is None]
-        # the bridge first, so no robot is stepped while runtimes go away
-        order = sorted(children, key=lambda c: c.robot_id is not None)
-        for child in order:
-            child.expected_exit = True
-            _signal_group(child.proc, signal.SIGTERM)
-            if child.robot_id is None:
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    child.proc.wait(_GRACE_S)
-        deadline = time.monotonic() + _GRACE_S
-        for child in order:
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                child.proc.wait(max(0.0, deadline - time.monotonic()))
-        for child in self._all:
-            if child.proc.poll() is None:
-                log.warning("%s (pid %d) ignored SIGTERM; killing it", child.name, child.proc.pid)
-            _signal_group(child.proc, signal.SIGKILL)  # also anything it started in its group
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                child.proc.wait(_GRACE_S)
+        self._children.stop_all()
         if self._tick_log is not None:
             self._tick_log.close()
             self._tick_log = None
@@ -725,14 +426,6 @@ class SilRun:
             self._tmp.cleanup()
             self._tmp = None
 
-    @staticmethod
-    def _tail(path: Path, lines: int = 3) -> str:
-        try:
-            text = path.read_text(encoding="utf-8", errors="replace").strip().splitlines()
-        except OSError:
-            return "(no output)"
-        return " | ".join(text[-lines:]) or "(no output)"
-
     # ---- running -------------------------------------------------------------------------------
     def wait(self, on_tick: Callable[[dict[str, Any]], None] | None = None) -> SilReport:
         """Follow the run to its end (applying kills and restarts), stop everything, report."""
@@ -743,7 +436,7 @@ class SilRun:
         restarts = sorted(cfg.restart, key=lambda p: p[1])
         limit = self._started_s + cfg.wall_limit_s
         tick_path = self.work_dir / "ticks.jsonl"
-        self._tick_log = open(tick_path, encoding="utf-8")
+        self._tick_log = JsonlFollower(tick_path)
         ended = False
         while not ended:
             if self._interrupted.is_set():
@@ -760,7 +453,7 @@ class SilRun:
                 self.kill_runtime(kills.pop(0)[0])
             while restarts and restarts[0][1] <= self._tick:
                 robot_id = restarts.pop(0)[0]
-                if robot_id in self._runtimes and self._runtimes[robot_id].proc.poll() is None:
+                if robot_id in self._runtimes and self._runtimes[robot_id].running:
                     self.kill_runtime(robot_id)
                 self.start_runtime(robot_id)
             self._check_children()
@@ -774,36 +467,22 @@ class SilRun:
                 raise SilError(f"the SIL run passed its wall-clock limit of {cfg.wall_limit_s:.0f} s at tick {self._tick}; "
                                "every process was stopped")
             time.sleep(_POLL_S)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            self._bridge.proc.wait(30.0)
+        self._bridge.wait(_SUMMARY_WAIT_S)
         self._bridge.expected_exit = True
         self._check_children()
         self.stop()
         return self._report()
 
     def _new_lines(self) -> list[dict[str, Any]]:
-        out = []
-        if self._tick_log is None:
-            return out
-        while True:
-            pos = self._tick_log.tell()
-            line = self._tick_log.readline()
-            if not line:
-                break
-            if not line.endswith("\n"):
-                self._tick_log.seek(pos)  # half a line: read it whole next time
-                break
-            with contextlib.suppress(json.JSONDecodeError):
-                out.append(json.loads(line))
-        return out
+        return [] if self._tick_log is None else self._tick_log.new_lines()
 
     def _check_children(self) -> None:
-        for child in self._all:
+        for child in self._children.children:
             code = child.proc.poll()
             if code is None or child.expected_exit:
                 continue
             child.expected_exit = True  # report once
-            what = f"{child.name} (pid {child.proc.pid}) exited with code {code} at tick {self._tick}: {self._tail(child.log_path)}"
+            what = f"{child.name} (pid {child.proc.pid}) exited with code {code} at tick {self._tick}: {child.tail()}"
             if child.robot_id is None:
                 if code != 0:
                     self.stop()
@@ -815,31 +494,15 @@ class SilRun:
 
     def _report(self) -> SilReport:
         assert self.work_dir is not None and self._bridge is not None
-        path = self.work_dir / "bridge.json"
-        if not path.exists():
+        summary = read_bridge_summary(self.work_dir / "bridge.json")
+        if summary is None:
             raise SilError(f"the bridge wrote no summary (exit code {self._bridge.proc.returncode}): "
-                           f"{self._tail(self._bridge.log_path)}")
-        summary = json.loads(path.read_text(encoding="utf-8"), parse_constant=float)
-        for key in ("initial_dt_per_robot", "final_dt_per_robot"):
-            if isinstance(summary.get(key), str):
-                summary[key] = float(summary[key])
-        by_id = {r["robot_id"]: r for r in summary.get("robots", [])}
-        robots = []
-        for robot_id in range(1, self.config.n_robots + 1):
-            logs = sorted(self.work_dir.glob(f"robot{robot_id}.jsonl")) + sorted(self.work_dir.glob(f"robot{robot_id}.r*.jsonl"))
-            robots.append(_robot_report(robot_id, logs, by_id.get(robot_id), self._events.get(robot_id, [])))
+                           f"{self._bridge.tail()}")
+        robots = collect_robot_reports(self.work_dir, self.config.n_robots, summary, self._events)
         return SilReport(
             config={k: (str(v) if isinstance(v, Path) else v) for k, v in self.config.__dict__.items()},
             summary=summary, robots=robots, crashed=list(self._crashed), wall_s=time.monotonic() - self._started_s,
         )
-
-
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
-    """Signal the child's process group (it leads one: start_new_session)."""
-    if proc.returncode is not None and sig != signal.SIGKILL:
-        return
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(proc.pid, sig)
 
 
 def run_sil(
