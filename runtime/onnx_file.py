@@ -1,37 +1,25 @@
-"""Just enough of the ONNX protobuf format to vet a model file before onnxruntime sees it.
+"""One question about an ONNX file that onnxruntime answers badly: does it keep weights outside?
 
-The robot runtime installs onnxruntime but not the ``onnx`` package, and onnxruntime's
-own errors for a bad file are multi-line C++ messages.  This reader walks the protobuf
-wire format (varints and length-delimited fields) of ``ModelProto`` to find:
+A robot gets one model file.  onnxruntime, handed the bytes of a model whose initializers live
+in external data files, fails with a multi-line C++ message about an empty model path; this
+reader walks the protobuf wire format (varints and length-delimited fields) of ``ModelProto``
+and counts the tensors whose data is outside the file (``TensorProto.data_location`` field
+14 == EXTERNAL, or a non-empty ``external_data`` field 13), so the runtime can say so in one
+line.  Everything else (metadata, inputs, outputs) the runtime reads from onnxruntime itself.
+The runtime installs onnxruntime but not the ``onnx`` package, hence no ``onnx`` import.
 
-* whether the bytes parse as a ModelProto at all (a truncated or foreign file does not),
-* ``metadata_props`` (field 14: key/value strings),
-* whether any initializer keeps its data outside the file (``TensorProto.data_location``
-  field 14 == EXTERNAL, or a non-empty ``external_data`` field 13).
-
-Field numbers are from onnx.proto (ModelProto: ir_version 1, graph 7, metadata_props 14;
-GraphProto: initializer 5, node 1, sparse_initializer 15; NodeProto: attribute 5;
-AttributeProto: t 5, g 6, tensors 10, graphs 11; TensorProto: external_data 13,
-data_location 14; StringStringEntryProto: key 1, value 2).
+Field numbers are from onnx.proto (ModelProto: ir_version 1, graph 7; GraphProto:
+initializer 5, node 1, sparse_initializer 15; NodeProto: attribute 5; AttributeProto: t 5,
+g 6, tensors 10, graphs 11; TensorProto: external_data 13, data_location 14).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
-__all__ = ["OnnxFileError", "OnnxFileInfo", "inspect_onnx_bytes"]
+__all__ = ["OnnxFileError", "external_tensor_count"]
 
 
 class OnnxFileError(ValueError):
     """The bytes are not a well-formed ONNX ModelProto."""
-
-
-@dataclass
-class OnnxFileInfo:
-    ir_version: int = 0
-    has_graph: bool = False
-    metadata: dict[str, str] = field(default_factory=dict)
-    external_tensors: int = 0
 
 
 def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
@@ -112,21 +100,19 @@ def _count_external_in_graph(buf: memoryview, depth: int = 0) -> int:
     return count
 
 
-def inspect_onnx_bytes(data: bytes) -> OnnxFileInfo:
-    """Parse the parts of a ModelProto the runtime vets; OnnxFileError if it is not one."""
+def external_tensor_count(data: bytes) -> int:
+    """How many tensors of a ModelProto keep their data outside the file; OnnxFileError if not one."""
     if len(data) < 8:
         raise OnnxFileError(f"only {len(data)} bytes")
-    buf = memoryview(data)
-    info = OnnxFileInfo()
-    for number, wire, value in _fields(buf):
+    ir_version = 0
+    graphs = 0
+    external = 0
+    for number, wire, value in _fields(memoryview(data)):
         if number == 1 and wire == 0:
-            info.ir_version = value
+            ir_version = value
         elif number == 7 and wire == 2:
-            info.has_graph = True
-            info.external_tensors += _count_external_in_graph(value)
-        elif number == 14 and wire == 2:
-            entry = {n: bytes(v).decode("utf-8", "replace") for n, w, v in _fields(value) if w == 2}
-            info.metadata[entry.get(1, "")] = entry.get(2, "")
-    if not info.has_graph or info.ir_version <= 0:
+            graphs += 1
+            external += _count_external_in_graph(value)
+    if not graphs or ir_version <= 0:
         raise OnnxFileError("no graph or IR version: not an ONNX model")
-    return info
+    return external

@@ -24,7 +24,7 @@ import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract, contract_diff
 from runtime.errors import ConfigError, ContractError, UnknownNameError
-from runtime.onnx_file import OnnxFileError, inspect_onnx_bytes
+from runtime.onnx_file import OnnxFileError, external_tensor_count
 
 __all__ = ["OnnxPolicy", "PolicyError", "shipped_model_path", "shipped_tasks", "METADATA_KEYS"]
 
@@ -75,19 +75,19 @@ class OnnxPolicy:
         except IsADirectoryError:
             raise PolicyError(f"{self.path} is a folder, not an ONNX model file") from None
         try:
-            info = inspect_onnx_bytes(data)
+            external = external_tensor_count(data)
         except OnnxFileError as exc:
             raise PolicyError(f"{self.path} is not a valid ONNX model ({exc}); is it truncated or another file type?") from None
-        if info.external_tensors:
+        if external:
             raise PolicyError(
-                f"{self.path} keeps {info.external_tensors} weight tensor(s) in external data files; "
+                f"{self.path} keeps {external} weight tensor(s) in external data files; "
                 "export with all weights embedded (swarm-export does)"
             )
-        self.metadata: dict[str, str] = info.metadata
+        self._session = self._make_session(data, threads)
+        self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         self._check_contract()
         self.task = self.metadata.get("swarm.task", "")
         self.contract_fingerprint = self.metadata["swarm.contract_fingerprint"]
-        self._session = self._make_session(data, threads)
         self._check_signature()
         self._input = np.zeros((1, *contract.window_shape), dtype=np.float32)
         self.q_values(self._input)  # warm-up: first run allocates
