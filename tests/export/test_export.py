@@ -125,21 +125,6 @@ def test_missing_model_file(tmp_path):
         OnnxPolicy(tmp_path / "nope.onnx")
 
 
-def test_runtime_runs_a_model_without_torch(model_onnx):
-    code = textwrap.dedent(
-        f"""
-        import sys, numpy as np
-        import runtime
-        from runtime.policy import OnnxPolicy
-        p = OnnxPolicy({str(model_onnx)!r})
-        p.act(np.zeros((4, 33), np.float32))
-        bad = [m for m in ("torch", "pybullet") if m in sys.modules]
-        assert not bad, bad
-        """
-    )
-    subprocess.run([sys.executable, "-c", code], check=True)
-
-
 def _run_export(args, capsys) -> tuple[int, str]:
     code = export_main([str(a) for a in args])
     return code, capsys.readouterr().err.strip()

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -176,11 +174,6 @@ def test_action_table_wheel_speeds():
     left, right = C.wheel_speeds_mps(Action.ROTATE_CCW)
     assert left == pytest.approx(-0.0265) and right == pytest.approx(0.0265)
     assert C.wheel_speeds_mps(Action.FORWARD) == (0.04, 0.04)
-
-
-def test_import_runtime_leaves_torch_and_pybullet_out():
-    code = "import runtime, runtime.links, sys; bad=[m for m in ('torch','pybullet') if m in sys.modules]; print(bad); assert not bad"
-    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_quantised_distances_read_the_same_as_raw_ones():

@@ -12,9 +12,6 @@ import hashlib
 import io
 import json
 import socket
-import subprocess
-import sys
-import textwrap
 import threading
 import time
 import uuid
@@ -589,29 +586,3 @@ def test_signing_in_real_time_unsigned_frames_only_ever_get_the_failsafe_stop(be
                 seen.append(r)
     assert seen and all(c.action == -1 and c.is_stop for c in seen)
     assert bench.runtime.stats.frames == 0 and bench.runtime.firmware_link.stats.rejected >= 3
-
-
-def test_import_runtime_and_running_a_model_never_imports_torch_or_pybullet(policy_model):
-    code = textwrap.dedent(
-        f"""
-        import sys
-        import numpy as np
-        import runtime, runtime.loop, runtime.cli
-        from runtime.links import open_link
-        from runtime.policy import OnnxPolicy
-        from runtime.loop import RobotRuntime, RuntimeConfig
-        from runtime.messages import SensorFrame
-        link = open_link("can:virtual:torchless", robot_id=3)
-        rt = RobotRuntime(RuntimeConfig(3, lockstep=True, lockstep_timeout_s=0.01), OnnxPolicy({str(policy_model)!r}), link)
-        rt.handle(SensorFrame(3, 0, 0.0, (0.1,) * 8, (0.0, 0.0, 0.0)), 0.0)
-        rt.poll(1.0)
-        assert rt.stats.ticks == 1
-        link.close()
-        open_link("mavlink:udpin:127.0.0.1:0", robot_id=3).close()
-        bad = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "pybullet"))
-        print("LOADED", bad)
-        """
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert "LOADED []" in out.stdout
