@@ -17,10 +17,12 @@
                                     Double-DQN step, priorities |delta| + xi
             metrics row; checkpoint every K episodes (atomic), replay included
 
-Output folder (``--out``): ``metrics.csv`` (one row per episode), ``checkpoint.pt``
-+ ``replay.npz`` (resume state), ``model.pt`` (the deliverable: target weights, config,
-contract, metrics summary; ``torch.load(weights_only=True)``), ``training.png``
-(thesis Figure 6.3 style).
+Output folder (``--out``): ``metrics.csv`` (one row per episode), ``checkpoint.pt`` and
+``replay-NNNNNN.npz`` (resume state: the replay memory is saved first, named by the number of
+episodes done, then the checkpoint that names it, then older replay files are removed; a crash in
+between leaves the previous pair valid), ``model.pt`` (the deliverable: target weights, config,
+contract, metrics summary; ``torch.load(weights_only=True)``), ``training.png`` (thesis Figure 6.3
+style).
 
 Resume: ``Trainer(..., resume=True)`` restores learner, replay, generators and metrics
 from the last checkpoint and continues with the next episode, so a killed run loses at
@@ -48,6 +50,7 @@ import json
 import logging
 import os
 import time
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -76,15 +79,11 @@ log = logging.getLogger(__name__)
 CHECKPOINT_FORMAT = 1
 MODEL_FORMAT = 1
 
-METRIC_FIELDS = (
-    "stage", "episode", "robots", "mean_joint_reward", "mean_dt_per_robot", "min_dt_per_robot",
-    "max_dt_per_robot", "steps", "collisions", "end_reason", "temperature", "fault_profile",
-    "mean_loss", "wall_s",
-)
-
 
 @dataclass(frozen=True)
 class EpisodeMetrics:
+    """One row of ``metrics.csv``: the columns are these fields, in this order."""
+
     stage: int
     episode: int
     robots: int
@@ -102,6 +101,12 @@ class EpisodeMetrics:
 
     def row(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+#: the columns of metrics.csv
+METRIC_FIELDS = tuple(f.name for f in dataclasses.fields(EpisodeMetrics))
+#: how each column is read back: its field's type (resolved, not the annotation's text)
+_METRIC_TYPES: dict[str, type] = typing.get_type_hints(EpisodeMetrics)
 
 
 def episode_seed(run_seed: int, stage: int, episode: int) -> int:
@@ -328,8 +333,10 @@ class Trainer:
         if not out.parent.exists():
             raise ConfigError(f"cannot create {out}: folder {out.parent} does not exist")
         out.mkdir(exist_ok=True)
-        for name in ("checkpoint.pt", "replay.npz", "model.pt", "metrics.csv", "training.png"):
+        for name in ("checkpoint.pt", "model.pt", "metrics.csv", "training.png"):
             (out / name).unlink(missing_ok=True)
+        for old in out.glob("replay-*.npz"):
+            old.unlink(missing_ok=True)
 
     def _checkpoint_config(self, requested: TrainConfig) -> TrainConfig:
         state = _load_torch(self.out_dir / "checkpoint.pt")
@@ -449,15 +456,13 @@ def _metrics_csv(metrics: list[EpisodeMetrics]) -> str:
 
 
 def _metrics_from_csv(text: str) -> list[EpisodeMetrics]:
-    out = []
-    types = {f.name: f.type for f in dataclasses.fields(EpisodeMetrics)}
-    for row in csv.DictReader(io.StringIO(text)):
-        kwargs = {}
-        for k, v in row.items():
-            kind = types[k]
-            kwargs[k] = int(v) if kind == "int" else float(v) if kind == "float" else v
-        out.append(EpisodeMetrics(**kwargs))
-    return out
+    """The rows :func:`_metrics_csv` wrote, each column parsed by its name (any column order)."""
+    reader = csv.DictReader(io.StringIO(text))
+    if reader.fieldnames is None:
+        return []
+    if sorted(reader.fieldnames) != sorted(METRIC_FIELDS):
+        raise ConfigError(f"metrics columns {reader.fieldnames} are not this runner's {list(METRIC_FIELDS)}")
+    return [EpisodeMetrics(**{k: _METRIC_TYPES[k](v) for k, v in row.items()}) for row in reader]
 
 
 def _load_torch(path: Path) -> dict[str, Any]:
