@@ -5,6 +5,7 @@
     python scripts/ship_policies.py train    [--tasks dispersion,chain] [--preset fast] [--seed 0]
     python scripts/ship_policies.py verify   [--tasks ...]     # retrain, compare bit for bit
     python scripts/ship_policies.py evaluate [--tasks ...] [--jobs 2]   # eval JSON, figures, README table
+    python scripts/ship_policies.py reproduce [--tasks ...] [--jobs 2]  # evaluate again, compare with the shipped JSON
     python scripts/ship_policies.py validate MODEL [MODEL ...]   # the selection figure of a candidate
 
 ``train`` runs ``swarm-train --task T --preset P --seed S`` into ``runs/ship/T`` and copies
@@ -26,6 +27,10 @@ and the README table between its markers): run seeds 1-5 (never seed 0, the one 
 were first looked at with), the thesis' sizes and tests plus 20 and 50 robots (1 test per
 seed there), fault profiles none, mild and harsh; the learned policy alone and with the
 safety guard, the task's rule baseline alone, the thesis' rows beside them.
+
+``reproduce`` runs the same evaluation into a temporary file and compares every test and every
+cell with the shipped ``models/T.eval.json`` (wall time and the model's absolute path aside);
+exit 1 on any difference.  It is how a change that must not alter behaviour proves it.
 """
 
 from __future__ import annotations
@@ -99,7 +104,8 @@ def verify(tasks: list[str]) -> int:
     return 1 if failures else 0
 
 
-def evaluate(tasks: list[str], jobs: int) -> None:
+def evaluate(tasks: list[str], jobs: int, out_dir: Path | None = None) -> None:
+    """The shipped evaluation; into ``models/`` (with figures and the README table) or ``out_dir``."""
     from runtime.rules import RULE_PREFIX
     from training.evaluate import (
         GridConfig, evaluate_grid, format_grid_table, grid_figure, load_policy, paper_rows, summarise_cells, write_grid_json,
@@ -116,11 +122,38 @@ def evaluate(tasks: list[str], jobs: int) -> None:
         cells = summarise_cells(task, results)
         grid = GridConfig(guards=(False, True), **common)
         models = {"policy": load_policy(model)[1], "rule": {"path": f"{RULE_PREFIX}{task}", "format": "rule"}}
-        write_grid_json(ROOT / "models" / f"{task}.eval.json", grid, models, cells, results, wall_s=wall_s)
-        grid_figure(task, cells, ROOT / "models" / f"{task}.eval.png")
-        print(format_grid_table(task, cells))
+        write_grid_json((out_dir or ROOT / "models") / f"{task}.eval.json", grid, models, cells, results, wall_s=wall_s)
         print(f"{task}: {len(results)} tests in {wall_s:.0f} s ({jobs} jobs)", flush=True)
-    _write_readme_table()
+        if out_dir is None:
+            grid_figure(task, cells, ROOT / "models" / f"{task}.eval.png")
+            print(format_grid_table(task, cells))
+    if out_dir is None:
+        _write_readme_table()
+
+
+def _comparable(path: Path) -> dict:
+    """An eval JSON without what may differ between identical evaluations (wall time, where the model lay)."""
+    data = json.loads(path.read_text())
+    data.pop("wall_s", None)
+    data["models"]["policy"].pop("path", None)
+    return data
+
+
+def reproduce(tasks: list[str], jobs: int) -> int:
+    failed = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for task in tasks:
+            evaluate([task], jobs, out_dir=Path(tmp))
+            shipped, again = _comparable(ROOT / "models" / f"{task}.eval.json"), _comparable(Path(tmp) / f"{task}.eval.json")
+            differ = sorted(k for k in set(shipped) | set(again) if shipped.get(k) != again.get(k))
+            if differ:
+                failed.append(task)
+                n_tests = sum(a != b for a, b in zip(shipped.get("tests", []), again.get("tests", [])))
+                print(f"{task}: DIFFERS in {', '.join(differ)} ({n_tests} of {len(again.get('tests', []))} tests differ)")
+            else:
+                print(f"{task}: reproduces exactly: {len(again['tests'])} tests and {len(again['cells'])} cells equal "
+                      f"to models/{task}.eval.json", flush=True)
+    return 1 if failed else 0
 
 
 def validate(models: list[str], jobs: int) -> None:
@@ -214,7 +247,7 @@ def _write_readme_table() -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("train", "verify", "evaluate", "validate", "table"),
+    parser.add_argument("what", choices=("train", "verify", "evaluate", "reproduce", "validate", "table"),
                         help="table: the README table and the figures again from the eval JSON files")
     parser.add_argument("models", nargs="*", help="validate: model files (.pt or .onnx)")
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated (default: all four)")
@@ -233,6 +266,8 @@ def main() -> int:
         return verify(tasks)
     elif args.what == "evaluate":
         evaluate(tasks, args.jobs)
+    elif args.what == "reproduce":
+        return reproduce(tasks, args.jobs)
     elif args.what == "validate":
         validate(args.models, args.jobs)
     else:
