@@ -1,57 +1,30 @@
-"""The SIL bridge: the firmware of every twin robot, and the radio between them.
+"""The SIL bridge: every twin robot's firmware, the radio between them, and the clock.
 
-The bridge owns a :class:`~sim_bridge.world.env.SwarmEnv` (twin + task + fault profile +
-contract) and, for each robot id ``k`` (twin robot ``k - 1``), speaks the firmware side of
-that robot's link: it sends a :class:`~runtime.messages.SensorFrame` every tick with the
-readings and pose the environment observed (:attr:`SwarmEnv.sensing`: faulted, on the
-contract's 1 cm grid) and receives :class:`~runtime.messages.WheelCommand`\\ s, which
-step the twin through :meth:`SwarmEnv.step_velocities`.  Sensing, faults, discrepancy and
-collisions therefore come from the one world code path the training environment uses.
+The bridge owns a :class:`~sim_bridge.world.env.SwarmEnv` (the same world code path training
+uses, so sensing, faults, discrepancy and collisions agree) and, for robot id ``k`` (twin robot
+``k - 1``), plays the firmware side of that robot's link.  The pieces:
 
-The bridge is also the radio: runtimes send their :class:`~runtime.messages.NeighbourState`
-on their firmware link, and the bridge relays each one to the robots the fault model's
-``deliveries()`` says receive it (loss, range, failed robots), ``latency`` ticks late
-(the state is held; its ``time_s`` is the sender's, so the receiver sees its true age).
-The relayed record keeps the sender's ``robot_id``.  With ``relay=False`` the runtimes share a
-neighbour link of their own (hardware style: ``mavlink:mcast:...``) and the bridge relays
-nothing (real time only; no message faults can apply then).
+* :class:`~sim_bridge.sil.firmware.FirmwareEmulator` -- one robot's firmware: SensorFrames out,
+  WheelCommands in, the wheel watchdog; :class:`~sim_bridge.sil.firmware.CommandSnap` turns a
+  command into exactly the action-table row it encodes (links quantise);
+* :class:`~sim_bridge.sil.radio.Radio` -- relays NeighbourStates with the fault model's loss,
+  range and latency (``relay=False``: the runtimes have a radio of their own);
+* :class:`~sim_bridge.sil.summary.EpisodeRecord` -- the per-tick figures and the evaluation
+  protocol's episode end, shared with ``swarm-eval``;
+* :class:`Bridge` (here) -- the pacing: lockstep rounds or the real-time clock.
 
-Two modes (``docs/protocol.md`` is the specification):
+Lockstep (deterministic, faster than real time), tick ``t``: SensorFrame(t) to every live
+robot; wait for every expected robot's NeighbourState(t); relay the deliveries of tick ``t``;
+send each robot the round marker ``Heartbeat(seq=t, role=BRIDGE)``; wait for every expected
+WheelCommand(t); step.  A robot that misses ``answer_timeout_s`` holds still and is not waited
+for until heard again (a killed runtime costs one timeout; a restarted one rejoins).  Under the
+``none`` fault profile the run equals the in-process :func:`training.evaluate.run_test` tick for
+tick.  Real time: the twin steps every tau of the monotonic clock with each robot's latest
+command; the watchdog stops a robot at the exact moment inside the tick; overrunning ticks are
+counted.  ``docs/protocol.md`` (sections 6 and 7) is the specification of both modes.
 
-*Lockstep* (deterministic, faster than real time).  Tick ``t``: SensorFrame(seq=t) to every
-live robot; wait for every expected robot's NeighbourState(t); relay the deliveries of tick
-``t`` (the state stored from tick ``t - latency``); send each robot the round marker
-``Heartbeat(seq=t, role=BRIDGE)``; wait for every expected robot's WheelCommand(t); step.
-A robot that misses a deadline (``answer_timeout_s``) holds still that tick and is no
-longer waited for until it is heard again, so a killed runtime costs one timeout and a
-restarted one rejoins by itself.  With the ``none`` fault profile the run equals the
-in-process :func:`training.evaluate.run_test` of the same policy and seed tick for tick.
-
-*Real time*.  The twin steps every ``tau_s`` of the monotonic clock with each robot's latest
-command.  Firmware timeout: a robot whose last WheelCommand is older than
-``firmware_timeout_s`` stops (SensorFrame status ``STOPPED_BY_TIMEOUT``), at the exact
-moment inside the tick (the twin's unicycle arc over a fraction ``f`` of a tick is the arc
-of the command scaled by ``f``).  Neighbour states are relayed as they arrive with the
-deliveries of the current tick; late ones are held ``latency`` ticks.  Ticks whose work
-overran the period are counted (``overruns``).
-
-Episode end and figures follow the evaluation protocol (``training/evaluate.py``):
-``max_steps`` ticks, or *settled* (no robot centre moved more than ``settle_distance_m``
-over ``settle_ticks`` ticks; ``steps_to_end`` is the last tick with motion), collisions
-are contact onsets.  :class:`sim_bridge.world.episode.EpisodeMonitor` is that one definition, shared with ``swarm-eval``.
-
-Departures and choices:
-
-* A WheelCommand whose velocities equal a row of the contract's action table within the
-  link's quantisation (MAVLink carries float32, CAN 0.1 mm/s) drives the twin with that
-  row exactly, so a float32 link does not make SIL drift from the in-process run; any
-  other command is used as sent.
-* On CAN each robot has its own bus (like a robot's own CAN bus); the bridge hears its
-  own multicast relays back and drops them by sender (``stats.filtered``).  CAN has no
-  signing: a process on a robot's bus can command it.
-* The runtime and the in-process environment both keep the newest state delivered from
-  each neighbour until the contract calls it stale, so lockstep SIL equals in-process under
-  ``none``, under latency and under message loss (hil_tests/test_faults.py).
+On CAN each robot has its own bus; the bridge hears its own multicast relays back and drops them
+by sender.  CAN has no signing: a process on a robot's bus can command it.
 """
 
 from __future__ import annotations
