@@ -1,20 +1,16 @@
 """Task discrepancies of the thesis (section 5.3) and the task registry.
 
-A *task* is one per-agent discrepancy function ``D_i`` (thesis 5.3.5: "the method can be
-expanded to any other task solely by designing a discrepancy function").  Rewards are built
-from ``D_i`` by training (sigma, ``U_M``, ``U_C``); this module only measures how far each
-robot is from the goal.
-
-Every task is a frozen :class:`TaskSpec` in a registry::
+A *task* is one per-agent discrepancy function ``D_i``: how far each robot is from the goal.
+Rewards are built from it by training (:mod:`sim_bridge.world.rewards`).  Every task is a frozen
+:class:`TaskSpec` in a registry::
 
     spec = get_task("dispersion")
     d_i = spec.discrepancy(positions)                   # [n] float64, D_i(t)
     d_t = spec.total(positions)                         # D_T(t) = sum_i D_i(t)
     d_moved = spec.discrepancy_only_moved(prev, new)    # [n], D_i(t-1, t)
 
-``discrepancy_only_moved(prev, new)[i]`` is ``D_i`` computed on ``prev`` with only row ``i``
-replaced by ``new[i]`` -- the thesis' ``D_i(t-1, t)`` ("only agent i has moved"), which the
-reward compares with ``D_i(t-1)`` so that an agent is judged on its own action alone.
+``discrepancy_only_moved(prev, new)[i]`` is ``D_i`` on ``prev`` with only row ``i`` replaced by
+``new[i]``: the thesis' "only agent i has moved", so an agent is judged on its own action alone.
 
 Adding a task.  Write ONE function ``f(positions [n, 2], params) -> D_i [n]`` and register it::
 
@@ -27,40 +23,14 @@ Adding a task.  Write ONE function ``f(positions [n, 2], params) -> D_i [n]`` an
 
     register_task(TaskSpec("ring", ring, RingParams(), min_robots=2))
 
-The "only agent i moved" variant then works with no extra code: the generic fallback builds the
-``n`` configurations "prev with row i replaced" and evaluates ``f`` on them -- in one call when
-the spec says ``batched=True`` (``f`` accepts ``[..., n, 2]`` and returns ``[..., n]``), else
-one call per robot.  A task may supply ``only_moved_fn(prev, new, params)`` to do better; the
-built-in dispersion, aggregation and chain tasks do it in O(n^2) (only distances from the moved
-robot change), instead of the fallback's O(n^3).
+The "only agent i moved" variant then needs no extra code: a generic fallback evaluates ``f`` on
+the ``n`` configurations "prev with row i replaced" (in one call with ``batched=True``).  A task
+may supply a faster ``only_moved_fn``, as the built-in dispersion, aggregation and chain do.
 
-Built-in tasks (constants from the thesis, Tables 6.2-6.5; lengths in metres):
-
-============== ================================================ ======= ======= ==========
-name           discrepancy                                      U_C     U_M     min robots
-============== ================================================ ======= ======= ==========
-dispersion     H_i = R (d_i1 - l)^2, R=3000, l=0.35 (eq. 5.4)   5       0.1     2
-square_lattice G_i, eqs. 5.7-5.13, R=1000, l=0.28               5       0.1     4 (composite)
-aggregation    I_i = R (rho_i - 0.6)^2, R=250 (eqs. 5.15-5.18)  30      0.1     2
-chain          J_i, eq. 5.22, R_c=10, R_d=1000, l=0.28          5       0.1     3
-============== ================================================ ======= ======= ==========
-
-Departures from / readings of the thesis (each also noted where it is implemented):
-
-- Square lattice, eq. 5.10: the constraint reads ``card(E_1 u ... u E_nS) = n_S``; it is a typo
-  for ``= n`` (the text right after says "the constraint enforces that all agents participate",
-  and a union of 4-sets cannot have ``n_S`` members for n_S = 2).  Here the chosen squares
-  cover every robot.  ``n_S`` is ``max (r-1)(c-1)`` over factorisations ``n = r c`` with
-  ``r, c >= 2`` (4 -> 1, 6 -> 2, 8 -> 3, 9 -> 4, 50 -> 36); counts with no such factorisation
-  (n < 4 or prime) are refused.  Exact optimisation up to ``exact_max_robots`` (default 9) robots, a
-  fitted lattice above (see :func:`square_assignment`).
-- Aggregation: ``n_i(t, x)`` counts robot ``i`` itself (``d_ii = 0 <= x``, as eq. 5.16 is
-  written over all of ``S_A``); ``l_A`` is the contract's body radius and ``x`` the contract's
-  sensor range (0.5 m).
-- Chain: the cosine's denominator is floored at ``coincidence_eps_m2`` so coincident robots give
-  a cosine of 0 instead of NaN (the thesis assumes distinct positions).
-- Square lattice ``discrepancy_only_moved`` above the exact cutoff keeps the squares found for
-  the unmoved configuration ``prev`` (re-fitting the lattice per robot would cost n fits).
+The built-in tasks (:func:`_builtin_specs`) take their constants from thesis Tables 6.2-6.5 (see
+each ``*Params`` class); where the code reads or departs from the thesis, the function or field
+concerned says so (square lattice: :func:`square_assignment`, :func:`square_lattice_only_moved`;
+aggregation: ``_aggregation_core``; chain: :class:`ChainParams`).
 """
 
 from __future__ import annotations
@@ -596,6 +566,10 @@ def square_assignment(positions: np.ndarray, params: SquareLatticeParams = Squar
     Up to ``params.exact_max_robots`` robots: the exact minimiser of eq. 5.10 (see
     ``_exact_cover``; ties are broken deterministically).  Above: unit cells of a fitted
     lattice (see ``_fitted_squares``).
+
+    Eq. 5.10's constraint reads ``card(E_1 u ... u E_nS) = n_S``, a typo for ``= n``: the text
+    right after it says "all agents participate", and a union of 4-sets cannot have ``n_S``
+    members for n_S = 2.  So the chosen squares cover every robot.
     """
     pos = _as_positions(positions, "positions")
     reason = _square_count_reason(pos.shape[0])
