@@ -1,9 +1,10 @@
 """The observation/action contract: the ONE code path from twin to robot.
 
 The policy's input window is built here and nowhere else.  The training
-environment (``sim_bridge``) and the deployed runtime (``runtime.loop``) both call
-:func:`build_step_features` and push the result into an :class:`ObservationWindow`;
-neither builds features its own way.  ``swarm-export`` writes
+environment (``sim_bridge``) calls :func:`build_step_features` for all its robots at
+once; the deployed runtime (``runtime.loop``) calls :func:`build_robot_step` for its one
+robot (bit-identical blocks, plus which neighbours it chose, for the tick log).  Both push
+the result into an :class:`ObservationWindow`; neither builds features its own way.  ``swarm-export`` writes
 :meth:`Contract.to_dict` and :meth:`Contract.fingerprint` into the ONNX model, and
 the runtime refuses a model whose contract differs from :data:`CONTRACT_V1`.
 
@@ -65,6 +66,8 @@ __all__ = [
     "CONTRACT_V1",
     "ObservationWindow",
     "build_step_features",
+    "build_robot_step",
+    "RobotStep",
     "readings_from_distances",
     "distances_from_readings",
     "quantise_distances",
@@ -262,7 +265,7 @@ def build_step_features(
     previous_actions: np.ndarray,
     contract: Contract = CONTRACT_V1,
 ) -> np.ndarray:
-    """One step block per robot, batched over robots.
+    """One step block per robot, batched over robots (the training environment's call).
 
     Shapes (n robots, m candidate neighbour messages per robot; m may be 0)::
 
@@ -274,10 +277,10 @@ def build_step_features(
         previous_actions   [n]        action index taken at the previous tick
         -> features        [n, 33]    float32
 
-    A deployed robot calls this with n = 1 and one row per neighbour it has heard.  For
-    n = 1 a shorter path runs (:func:`_one_robot_features`: the same operations on the same
-    values with fewer numpy calls); it returns bit-identical blocks, which
-    ``tests/runtime/test_contract_fast_path.py`` checks against the batched path.
+    A deployed robot calls :func:`build_robot_step` instead (one robot, and it also says
+    which neighbours it chose).  For n = 1 this function takes that one-robot path too; it
+    returns bit-identical blocks, which ``tests/runtime/test_contract_fast_path.py`` checks
+    against the batched path.
     """
     c = contract
     own_readings = np.asarray(own_readings, dtype=np.float32)
@@ -302,7 +305,8 @@ def build_step_features(
     if prev.shape != (n,) or not ((prev >= 0) & (prev < c.n_actions)).all():
         raise ContractError(f"previous_actions must be [n] ints in 0..{c.n_actions - 1}; got {prev!r}")
     if n == 1:
-        return _one_robot_features(own_readings, own_pose, nb_pose, nb_read, ages, int(prev.astype(np.int64)[0]), c)
+        step = _one_robot_step(own_readings[0], own_pose[0], nb_pose[0], nb_read[0], ages[0], int(prev.astype(np.int64)[0]), c)
+        return step.features[None]
     return _batched_features(own_readings, own_pose, nb_pose, nb_read, ages, prev, c)
 
 
@@ -315,7 +319,11 @@ def _batched_features(
     prev: np.ndarray,
     c: Contract,
 ) -> np.ndarray:
-    """The batched path of :func:`build_step_features` (inputs converted and checked there)."""
+    """The batched path of :func:`build_step_features` (inputs converted and checked there).
+
+    One of the two places that apply the neighbour-selection rule (the module docstring),
+    vectorised over robots; :func:`_one_robot_step` is the other, for one robot.
+    """
     n = own_readings.shape[0]
     m = nb_pose.shape[1]
     out = np.zeros((n, c.features_per_step), dtype=np.float32)
@@ -354,23 +362,83 @@ def _batched_features(
     return out
 
 
+@dataclass(frozen=True)
+class RobotStep:
+    """One robot's step block and the neighbour messages it was built from.
+
+    ``features`` [features_per_step] float32 (the caller owns it).  Per candidate message,
+    in the order given: ``distances_m`` (centre distance from my pose, both float32-
+    quantised) and ``fresh`` (``0 <= age_s <= max_message_age_s``).  ``chosen``: indices of
+    the messages that fill the neighbour blocks, nearest first -- fresh ones with a finite
+    distance, at most ``n_neighbours``.
+    """
+
+    features: np.ndarray
+    distances_m: tuple[float, ...]
+    fresh: tuple[bool, ...]
+    chosen: tuple[int, ...]
+
+
+def build_robot_step(
+    own_readings: np.ndarray,
+    own_pose: np.ndarray,
+    neighbour_poses: np.ndarray,
+    neighbour_readings: np.ndarray,
+    neighbour_ages_s: np.ndarray,
+    previous_action: int,
+    contract: Contract = CONTRACT_V1,
+) -> RobotStep:
+    """One robot's step block (the deployed runtime's call); :func:`build_step_features` for n = 1.
+
+    Shapes (m candidate neighbour messages, may be 0)::
+
+        own_readings       [8]     normalised readings (readings_from_distances)
+        own_pose           [3]     x_m, y_m, yaw_rad
+        neighbour_poses    [m, 3]  each message's sender pose
+        neighbour_readings [m, 8]  each message's normalised readings
+        neighbour_ages_s   [m]     age of each message; nan (or > limit) = no message
+        previous_action    int     action index taken at the previous tick
+
+    The features are bit-identical to row 0 of :func:`build_step_features` on the same
+    inputs with a leading axis of 1.
+    """
+    c = contract
+    own_readings = np.asarray(own_readings, dtype=np.float32)
+    own_pose = np.asarray(own_pose, dtype=np.float32).astype(np.float64)
+    nb_pose = np.asarray(neighbour_poses, dtype=np.float32).astype(np.float64)
+    nb_read = np.asarray(neighbour_readings, dtype=np.float32)
+    ages = np.asarray(neighbour_ages_s, dtype=np.float64)
+    prev = np.asarray(previous_action)
+    if own_readings.shape != (c.n_sensors,) or own_pose.shape != (3,):
+        raise ContractError(
+            f"own_readings must be [{c.n_sensors}] and own_pose [3]; got {own_readings.shape} and {own_pose.shape}"
+        )
+    if nb_pose.ndim != 2 or nb_pose.shape[1] != 3:
+        raise ContractError(f"neighbour_poses must be [m, 3]; got {nb_pose.shape}")
+    m = nb_pose.shape[0]
+    if nb_read.shape != (m, c.n_sensors) or ages.shape != (m,):
+        raise ContractError(
+            f"neighbour_readings must be [m, {c.n_sensors}] and neighbour_ages_s [m]; "
+            f"got {nb_read.shape} and {ages.shape} for m={m}"
+        )
+    if prev.shape != () or not 0 <= prev < c.n_actions:
+        raise ContractError(f"previous_action must be an int in 0..{c.n_actions - 1}; got {previous_action!r}")
+    return _one_robot_step(own_readings, own_pose, nb_pose, nb_read, ages, int(prev), c)
+
+
 @functools.lru_cache(maxsize=16)
 def _absent_block(contract: Contract) -> np.ndarray:
-    """A step block [1, F] with zero readings, no previous action and both neighbours absent (read-only)."""
-    out = np.zeros((1, contract.features_per_step), dtype=np.float32)
+    """A step block [F] with zero readings, no previous action and both neighbours absent (read-only)."""
+    out = np.zeros(contract.features_per_step, dtype=np.float32)
     for j in range(contract.n_neighbours):
         base = contract.n_sensors + j * contract.neighbour_block
-        out[0, base + contract.n_sensors] = contract.absent_neighbour_distance
-        out[0, base + contract.n_sensors + 1] = contract.absent_neighbour_bearing
+        out[base + contract.n_sensors] = contract.absent_neighbour_distance
+        out[base + contract.n_sensors + 1] = contract.absent_neighbour_bearing
     out.setflags(write=False)
     return out
 
 
-#: up to this many neighbour messages, the one-robot path selects in plain Python (cheaper than numpy's overhead)
-_PYTHON_SELECT_MAX = 16
-
-
-def _one_robot_features(
+def _one_robot_step(
     own_readings: np.ndarray,
     own_pose: np.ndarray,
     nb_pose: np.ndarray,
@@ -378,9 +446,12 @@ def _one_robot_features(
     ages: np.ndarray,
     prev: int,
     c: Contract,
-) -> np.ndarray:
-    """:func:`_batched_features` for one robot, with a fraction of the numpy calls.
+) -> RobotStep:
+    """:func:`_batched_features` for one robot (inputs converted and checked by the caller).
 
+    The second place that applies the neighbour-selection rule: plain Python over the m
+    messages is several times cheaper than numpy's per-call overhead at the m a robot hears
+    (and no slower up to ~50), which is what keeps a robot's whole step within its budget.
     Why it is bit-identical to the batched path on the same (converted) inputs:
 
     * distances and bearings come from the same ufuncs (``np.hypot``, ``np.arctan2``) on the
@@ -390,49 +461,35 @@ def _one_robot_features(
       (subtraction, division, the float32 casts); Python's float ``%`` is the same algorithm as
       numpy's ``remainder`` (fmod, then the divisor's sign); comparisons are the same IEEE
       comparisons, and ``min(d, scale)`` picks the double ``np.minimum`` picks (``d`` is
-      finite for a fresh neighbour);
-    * selection: sorting the fresh messages by (distance, message index) is exactly the
-      batched stable argsort with stale ones keyed ``inf`` (fresh distances are finite, so
+      finite for a chosen neighbour);
+    * selection: sorting the usable messages by (distance, message index) is exactly the
+      batched stable argsort with the others keyed ``inf`` (usable distances are finite, so
       there are no NaN keys).
     """
     out = _absent_block(c).copy()
-    out[0, : c.n_sensors] = own_readings[0]
-    out[0, c.features_per_step - c.n_actions + prev] = 1.0
-    m = nb_pose.shape[1]
-    if m == 0:
-        return out
-    x, y, yaw = own_pose[0]
-    dx = nb_pose[0, :, 0] - x
-    dy = nb_pose[0, :, 1] - y
-    dist = np.hypot(dx, dy)
-    if m <= _PYTHON_SELECT_MAX:
-        limit = c.max_message_age_s
-        isfinite = math.isfinite
-        dists = dist.tolist()
-        fresh = [
-            (d, i)
-            for i, (a, d) in enumerate(zip(ages[0].tolist(), dists))
-            if isfinite(a) and a >= 0.0 and a <= limit and isfinite(d)
-        ]
-        chosen = [i for _, i in sorted(fresh)[: c.n_neighbours]]
-    else:
-        a = ages[0]
-        with np.errstate(invalid="ignore"):
-            mask = np.isfinite(a) & (a >= 0.0) & (a <= c.max_message_age_s) & np.isfinite(dist)
-        order = np.argsort(np.where(mask, dist, np.inf), kind="stable")[: c.n_neighbours].tolist()
-        chosen = [i for i in order if mask[i]]
-        dists = dist.tolist()
-    if not chosen:
-        return out
-    angles = np.arctan2(dy, dx).tolist()
-    two_pi = 2.0 * math.pi
-    scale = c.distance_scale_m
-    for j, idx in enumerate(chosen):
-        base = c.n_sensors + j * c.neighbour_block
-        out[0, base : base + c.n_sensors] = nb_read[0, idx]
-        out[0, base + c.n_sensors] = min(dists[idx], scale) / scale
-        out[0, base + c.n_sensors + 1] = ((angles[idx] - yaw + math.pi) % two_pi - math.pi) / math.pi
-    return out
+    out[: c.n_sensors] = own_readings
+    out[c.features_per_step - c.n_actions + prev] = 1.0
+    if nb_pose.shape[0] == 0:
+        return RobotStep(out, (), (), ())
+    x, y, yaw = own_pose
+    dx = nb_pose[:, 0] - x
+    dy = nb_pose[:, 1] - y
+    dists = np.hypot(dx, dy).tolist()
+    limit = c.max_message_age_s
+    isfinite = math.isfinite
+    fresh = [isfinite(a) and 0.0 <= a <= limit for a in ages.tolist()]
+    usable = sorted([(d, i) for i, d in enumerate(dists) if fresh[i] and isfinite(d)])
+    chosen = tuple(i for _, i in usable[: c.n_neighbours])
+    if chosen:
+        angles = np.arctan2(dy, dx).tolist()
+        two_pi = 2.0 * math.pi
+        scale = c.distance_scale_m
+        for j, idx in enumerate(chosen):
+            base = c.n_sensors + j * c.neighbour_block
+            out[base : base + c.n_sensors] = nb_read[idx]
+            out[base + c.n_sensors] = min(dists[idx], scale) / scale
+            out[base + c.n_sensors + 1] = ((angles[idx] - yaw + math.pi) % two_pi - math.pi) / math.pi
+    return RobotStep(out, tuple(dists), tuple(fresh), chosen)
 
 
 class ObservationWindow:

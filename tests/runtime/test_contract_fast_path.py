@@ -1,7 +1,7 @@
-"""The one-robot path of ``build_step_features`` is bit-identical to the batched path.
+"""The one-robot path (``build_robot_step``) is bit-identical to the batched ``build_step_features``.
 
-The deployed runtime builds its features with n = 1 (the fast path); the twin and the SIL
-reference run batched over n robots.  Lockstep SIL must match the in-process twin tick for
+The deployed runtime builds its features for its one robot (the fast path); the twin and
+the SIL reference run batched over n robots.  Lockstep SIL must match the in-process twin tick for
 tick, so the two paths must agree bit for bit, including ties, stale/NaN/negative ages, ages
 at the freshness limit, coincident poses and poses that overflow float32.
 """
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from runtime import contract as contract_module
-from runtime.contract import CONTRACT_V1, Contract, build_step_features
+from runtime.contract import CONTRACT_V1, Contract, build_robot_step, build_step_features
 
 AGES = np.array([0.0, 0.2, 0.4, 0.6, 0.6000000000000001, 0.5999999999999999, -0.1, -0.0, np.nan, np.inf, -np.inf])
 
@@ -71,11 +71,14 @@ def test_one_robot_path_is_bit_identical_to_the_batched_path(contract, n_cases):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # overflowing poses warn in both paths alike
         for case in range(n_cases):
-            m = case % 9 if case % 10 else 17 + case % 7  # 0..8 messages; sometimes more (the numpy selection)
+            m = case % 9 if case % 10 else 17 + case % 7  # 0..8 messages; sometimes more
             own, pose, nb_pose, nb_read, ages, prev = random_case(rng, m)
-            fast = build_step_features(own, pose, nb_pose, nb_read, ages, prev, contract)
+            fast = build_robot_step(own[0], pose[0], nb_pose[0], nb_read[0], ages[0], prev[0], contract).features[None]
             reference = batched_reference(own, pose, nb_pose, nb_read, ages, prev, contract)
             np.testing.assert_array_equal(bits(fast), bits(reference), err_msg=f"case {case}, m={m}")
+            # build_step_features at n = 1 (a caller with a batch of one) gives the same block
+            as_batch = build_step_features(own, pose, nb_pose, nb_read, ages, prev, contract)
+            np.testing.assert_array_equal(bits(as_batch), bits(reference), err_msg=f"case {case}, m={m}, n=1")
             if case % 4 == 0:
                 # and the same robot as one row of a batch, as the twin computes it
                 others = [random_case(rng, m) for _ in range(2)]
@@ -87,8 +90,8 @@ def test_one_robot_path_is_bit_identical_to_the_batched_path(contract, n_cases):
 
 def test_fast_path_is_taken_for_one_robot_and_refuses_the_same_bad_input(monkeypatch):
     calls = []
-    original = contract_module._one_robot_features
-    monkeypatch.setattr(contract_module, "_one_robot_features", lambda *a: calls.append(1) or original(*a))
+    original = contract_module._one_robot_step
+    monkeypatch.setattr(contract_module, "_one_robot_step", lambda *a: calls.append(1) or original(*a))
     rng = np.random.default_rng(1)
     build_step_features(*random_case(rng, 3))
     assert calls == [1]
@@ -96,6 +99,8 @@ def test_fast_path_is_taken_for_one_robot_and_refuses_the_same_bad_input(monkeyp
     for bad in (np.array([5]), np.array([-1]), np.array([np.nan])):
         with pytest.raises(contract_module.ContractError, match="previous_actions"):
             build_step_features(own, pose, nb_pose, nb_read, ages, bad)
+        with pytest.raises(contract_module.ContractError, match="previous_action"):
+            build_robot_step(own[0], pose[0], nb_pose[0], nb_read[0], ages[0], bad[0])
     assert calls == [1]
 
 
@@ -107,3 +112,7 @@ def test_absent_block_template_cannot_be_corrupted_by_a_caller():
                                 np.zeros((1, 0)), np.array([0]))
     slices = CONTRACT_V1.feature_slices()
     assert again[0, slices["neighbour1_distance"]] == 1.0 and again[0, slices["own_readings"]].sum() == 0.0
+    mine = build_robot_step(np.zeros(8), np.zeros(3), np.zeros((0, 3)), np.zeros((0, 8)), np.zeros(0), 0).features
+    mine[:] = 7.0
+    again = build_robot_step(np.zeros(8), np.zeros(3), np.zeros((0, 3)), np.zeros((0, 8)), np.zeros(0), 0).features
+    assert again[slices["neighbour1_distance"]] == 1.0 and again[slices["own_readings"]].sum() == 0.0
