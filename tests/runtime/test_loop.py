@@ -11,6 +11,7 @@ import copy
 import hashlib
 import io
 import json
+import math
 import socket
 import threading
 import time
@@ -220,6 +221,41 @@ def test_failsafe_stops_after_two_tau_of_silence_every_tau_then_resumes_with_a_f
     action, window = Expected(onnx_policy).step(fr, [], [])
     assert cmd.action == action and cmd.seq == 3
     np.testing.assert_array_equal(rt.window, window)
+
+
+def test_failsafe_timeline_stop_at_exactly_two_tau_then_every_tau_until_frames_return(onnx_policy):
+    """Five frames one tau apart, 1.35 s of silence, three more: the failsafe to the microsecond."""
+    clock = FakeClock()
+    rt, link, _ = make_runtime(onnx_policy, clock)
+    rng = np.random.default_rng(12)
+    start = clock()
+    last_frame = start + 4 * TAU
+    resumed = last_frame + 1.35
+    arrivals = [start + k * TAU for k in range(5)] + [resumed + k * TAU for k in range(3)]
+    end = resumed + 3 * TAU
+    seen: list[tuple[float, WheelCommand]] = []
+    seq = 0
+    while clock() < end:
+        due = arrivals[0] if arrivals else math.inf
+        clock.now_s = min(due, rt.next_deadline_s(), end)
+        before = len(link.sent)
+        if arrivals and clock() >= arrivals[0]:
+            arrivals.pop(0)
+            rt.handle(frame(seq, rng), clock())
+            seq += 1
+        else:
+            rt.poll(clock())
+        seen += [(clock(), r) for r in link.sent[before:] if isinstance(r, WheelCommand)]
+    fed = [c for t, c in seen if t <= last_frame + TAU]
+    assert len(fed) >= 5 and all(c.action >= 0 for c in fed)
+    stops = [(t, c) for t, c in seen if c.action == -1 and last_frame < t < resumed]
+    assert [t - last_frame for t, _ in stops] == pytest.approx([2 * TAU + k * TAU for k in range(5)], abs=1e-9)
+    assert all(c.is_stop and c.seq == 4 for _, c in stops)
+    holds = [c for t, c in seen if last_frame + TAU < t < last_frame + 2 * TAU]
+    assert holds and all(c == fed[-1] for c in holds), "before 2 tau of silence the last command is held"
+    after = [(t, c) for t, c in seen if t >= resumed]
+    assert after and all(c.action >= 0 for _, c in after), "normal commands must resume when frames return"
+    assert after[0][0] - resumed <= TAU and after[0][1].seq == 5
 
 
 def test_failsafe_also_covers_a_runtime_that_never_heard_its_firmware(onnx_policy):
@@ -483,56 +519,32 @@ def test_lockstep_handshake_over_a_real_link_matches_the_contract_and_policy(ben
 
 
 @pytest.mark.slow
-def test_failsafe_measured_over_udp_stop_within_two_tau_every_tau_until_frames_return(bench_factory):
+def test_failsafe_over_udp_a_stop_follows_silent_firmware_and_commands_resume_with_frames(bench_factory):
+    """End to end over real UDP, with margins no machine load can break.
+
+    The exact timeline (stop at 2 tau, then every tau) is pinned on the fake clock by
+    test_failsafe_timeline_stop_at_exactly_two_tau_then_every_tau_until_frames_return.
+    Only stops carrying the last frame's seq count: a stop the runtime sent for an
+    earlier, load-induced gap in the feed cannot pass for this one.
+    """
     bench = bench_factory("mavlink")
     bridge = bench.bridge
     rng = np.random.default_rng(12)
-    arrivals: list[tuple[float, WheelCommand]] = []
-    stop_collecting = threading.Event()
-
-    def collect() -> None:
-        while not stop_collecting.is_set():
-            r = bridge.recv(0.05)
-            if isinstance(r, WheelCommand):
-                arrivals.append((time.monotonic(), r))
-
-    collector = threading.Thread(target=collect, daemon=True)
-    collector.start()
-    seq = 0
-
-    def feed(n: int) -> float:
-        """Send n frames one tau apart; returns when the last one left."""
-        nonlocal seq
-        sent = 0.0
-        for k in range(n):
-            if k:
-                time.sleep(TAU)
-            bridge.send(frame(seq, rng))
-            sent = time.monotonic()
-            seq += 1
-        return sent
-
-    first_fed = time.monotonic()
-    last_frame = feed(5)
-    time.sleep(max(0.0, last_frame + 1.35 - time.monotonic()))  # the firmware falls silent
-    resumed = time.monotonic()
-    feed(3)
-    time.sleep(TAU)
-    stop_collecting.set()
-    collector.join(2.0)
-
-    fed = [(t, c) for t, c in arrivals if first_fed + 0.05 < t <= last_frame + 0.01]
-    assert len(fed) >= 4 and all(c.action >= 0 for _, c in fed)
-    stops = [(t, c) for t, c in arrivals if c.action == -1 and last_frame < t < resumed + 0.05]
-    assert stops and all(c.is_stop for _, c in stops)
-    first_stop = stops[0][0] - last_frame
-    assert 2 * TAU - 0.01 <= first_stop <= 2 * TAU + 0.1, f"first stop {first_stop * 1000:.0f} ms after the last frame"
-    gaps = np.diff([t for t, _ in stops])
-    assert len(stops) >= 4 and np.all((gaps > TAU - 0.05) & (gaps < TAU + 0.1)), f"stop gaps {gaps}"
-    after = [(t, c) for t, c in arrivals if t > resumed + 0.05]
-    assert after and all(c.action >= 0 for _, c in after), "normal commands must resume when frames return"
-    assert after[0][0] - resumed <= TAU + 0.1
-    print(f"\nfailsafe: first stop {first_stop * 1000:.1f} ms after the last SensorFrame; stop gaps (ms) {np.round(gaps * 1000, 1)}")
+    for seq in range(5):
+        if seq:
+            time.sleep(TAU)
+        last_sent = time.monotonic()  # read before sending: the runtime cannot have the frame earlier
+        bridge.send(frame(seq, rng))
+    first = bench.expect(WheelCommand, 2.5, where=lambda c: c.action == -1 and c.seq == 4)
+    waited = time.monotonic() - last_sent
+    assert first.is_stop
+    assert 2 * TAU <= waited <= 2.5, f"the first stop came {waited:.3f} s after the last SensorFrame"
+    bench.expect(WheelCommand, 2.0, where=lambda c: c.action == -1 and c.seq == 4)  # and it repeats
+    for seq in range(5, 8):
+        bridge.send(frame(seq, rng))
+        time.sleep(TAU)
+    resumed = bench.expect(WheelCommand, 2.0, where=lambda c: c.seq >= 5)
+    assert resumed.action >= 0, "normal commands must resume when frames return"
 
 
 def test_signing_unsigned_or_forged_frames_and_markers_are_never_acted_on(bench_factory):
