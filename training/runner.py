@@ -147,7 +147,7 @@ class Trainer:
         get_task(config.task).validate_robot_count(config.stages[0].robots)
         for stage in config.stages:
             get_task(config.task).validate_robot_count(stage.robots)
-        self._prepare_out_dir(config, resume=resume, force=force)
+        self._prepare_out_dir(resume=resume, force=force)
         if resume:
             config = self._checkpoint_config(config)
         self.config = config
@@ -316,7 +316,7 @@ class Trainer:
         )
 
     # ---- files -------------------------------------------------------------------------------
-    def _prepare_out_dir(self, config: TrainConfig, *, resume: bool, force: bool) -> None:
+    def _prepare_out_dir(self, *, resume: bool, force: bool) -> None:
         out = self.out_dir
         if out.exists() and not out.is_dir():
             raise ConfigError(f"--out {out} is a file; give a folder")

@@ -85,7 +85,9 @@ def sim_main(argv: list[str] | None = None) -> int:
     setup_logging(args)
     from runtime.files import check_output_path
     from runtime.links.mavlink_codec import load_signing_key
-    from sim_bridge.sil.bridge import Bridge, BridgeConfig, TickReport, write_summary
+    from sim_bridge.sil.bridge import Bridge
+    from sim_bridge.sil.config import BridgeConfig
+    from sim_bridge.sil.summary import TickReport, write_summary
 
     tick_file = None
     try:
@@ -199,7 +201,8 @@ def sil_main(argv: list[str] | None = None) -> int:
     prog = "swarm-sil"
     args = _sil_parser().parse_args(argv)
     setup_logging(args, default=logging.WARNING)
-    from sim_bridge.sil.launcher import SilConfig, SilError, SilRun, format_report, run_sil
+    from sim_bridge.sil.launcher import SilConfig, SilError, SilRun, run_sil
+    from sim_bridge.sil.report import format_report
 
     try:
         config = SilConfig(

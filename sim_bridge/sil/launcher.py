@@ -50,33 +50,19 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_write_text, check_output_path
 from runtime.links import LinkError, open_link
-from sim_bridge.sil.bridge import BridgeConfig, LinkPlan
-from sim_bridge.sil.processes import GRACE_S, RUN_TAG_ENV, Child, ChildProcesses
+from sim_bridge.sil.config import BridgeConfig, LinkPlan
+from sim_bridge.sil.processes import GRACE_S, Child, ChildProcesses
 from sim_bridge.sil.report import (
     JsonlFollower,
-    RobotReport,
     SilReport,
     collect_robot_reports,
-    format_report,
     read_bridge_summary,
     read_jsonl,
     trajectory_figure,
 )
 from sim_bridge.world.faults import load_fault_profile
 
-__all__ = [
-    "SilConfig",
-    "SilError",
-    "SilRun",
-    "SilReport",
-    "RobotReport",
-    "preflight",
-    "run_sil",
-    "format_report",
-    "trajectory_figure",
-    "free_port_base",
-    "RUN_TAG_ENV",
-]
+__all__ = ["SilConfig", "SilError", "SilRun", "preflight", "run_sil", "free_port_base"]
 
 log = logging.getLogger(__name__)
 
@@ -280,11 +266,6 @@ class SilRun:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
-
-    @property
-    def ports(self) -> list[int]:
-        plan = self._checked.plan if self._checked is not None else self.config.bridge_config().plan
-        return plan.ports(self.config.n_robots)
 
     @property
     def tick(self) -> int:
