@@ -36,6 +36,7 @@ from runtime.links.base import MalformedFrame, RejectedFrame  # noqa: E402
 from runtime.links.dialect import swarm as dialect  # noqa: E402
 from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap, SigningConfig, signing_timestamp  # noqa: E402
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand  # noqa: E402
+from tests.support.wire import split_mavlink_frames  # noqa: E402
 
 ROBOT = 3
 KEY = hashlib.sha256(b"swarm-deploy benchmark key").digest()
@@ -78,22 +79,13 @@ def bench_mavlink_codec(repeats: int) -> list[dict[str, Any]]:
                 {
                     "record": name,
                     "signed": signed,
-                    "frames": len(_split(datagrams[0])),
+                    "frames": len(split_mavlink_frames(datagrams[0])),
                     "bytes": len(datagrams[0]),
                     "encode_us": encode_s / repeats * 1e6,
                     "decode_us": decode_s / repeats * 1e6,
                 }
             )
     return rows
-
-
-def _split(datagram: bytes) -> list[bytes]:
-    frames, pos = [], 0
-    while pos < len(datagram):
-        size = 10 + datagram[pos + 1] + 2 + (13 if datagram[pos + 2] & 1 else 0)
-        frames.append(datagram[pos : pos + size])
-        pos += size
-    return frames
 
 
 def _well_framed(rng: random.Random, key: bytes | None) -> bytes:

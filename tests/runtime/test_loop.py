@@ -29,6 +29,7 @@ from runtime.loop import RobotRuntime, RuntimeConfig
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.support.fakes import FakeClock
 from tests.support.links import LinkRecorder, memory_link
+from tests.support.records import neighbour_state_near, random_sensor_frame
 
 ROBOT = 3
 TAU = CONTRACT_V1.tau_s
@@ -37,29 +38,6 @@ WRONG_KEY = hashlib.sha256(b"an attacker's key").digest()
 
 
 # ---- helpers ---------------------------------------------------------------------------------
-def grid(values: np.ndarray) -> tuple[float, ...]:
-    """Distances on the contract's 1 cm grid (what every link carries exactly)."""
-    return tuple(float(v) for v in np.round(np.asarray(values) / 0.01) * 0.01)
-
-
-def f32(values) -> tuple[float, ...]:
-    return tuple(float(np.float32(v)) for v in values)
-
-
-def frame(seq: int, rng: np.random.Generator, pose=None, robot: int = ROBOT, time_s: float | None = None) -> SensorFrame:
-    readings = grid(rng.uniform(0.0, 0.45, 8))
-    readings = tuple(np.inf if k % 3 == 0 else r for k, r in enumerate(readings))  # some see nothing
-    if pose is None:
-        pose = f32((rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-3.0, 3.0)))
-    return SensorFrame(robot, seq, round(seq * TAU, 3) if time_s is None else time_s, readings, pose)
-
-
-def state_near(robot: int, seq: int, time_s: float, around: SensorFrame, rng: np.random.Generator) -> NeighbourState:
-    x, y, _ = around.pose
-    pose = f32((x + rng.uniform(-0.4, 0.4), y + rng.uniform(-0.4, 0.4), rng.uniform(-3.0, 3.0)))
-    return NeighbourState(robot, seq, time_s, pose, grid(rng.uniform(0.0, 0.45, 8)))
-
-
 @dataclass
 class Expected:
     """The contract's own computation of what the runtime must do, tick by tick."""
@@ -138,10 +116,10 @@ def test_realtime_tick_sends_state_and_the_policy_action_on_the_contract_window(
     expected = Expected(onnx_policy)
     sensitive = 0
     for t in range(10, 16):
-        fr = frame(t, rng)
+        fr = random_sensor_frame(t, rng)
         rx = clock()
         rt.handle(fr, rx)
-        nb = [state_near(5, t, fr.time_s, fr, rng), state_near(2, t - 1, fr.time_s - TAU, fr, rng)]
+        nb = [neighbour_state_near(5, t, fr.time_s, fr, rng), neighbour_state_near(2, t - 1, fr.time_s - TAU, fr, rng)]
         for s in nb:
             rt.handle(s, clock())
         out = until_command(rt, link, clock)
@@ -162,11 +140,11 @@ def test_realtime_neighbour_age_is_my_clock_since_the_frame_minus_its_time(onnx_
     clock = FakeClock(50.0)
     rt, link, log = make_runtime(onnx_policy, clock)
     rng = np.random.default_rng(2)
-    fr = frame(10, rng)  # time_s = 2.0
+    fr = random_sensor_frame(10, rng)  # time_s = 2.0
     rt.handle(fr, clock())
     clock.advance(0.03)
-    rt.handle(state_near(4, 10, fr.time_s + 0.02, fr, rng), clock())  # stamped after my frame: its clock ran on
-    rt.handle(state_near(6, 7, fr.time_s - 3 * TAU - 0.1, fr, rng), clock())  # old
+    rt.handle(neighbour_state_near(4, 10, fr.time_s + 0.02, fr, rng), clock())  # stamped after my frame: its clock ran on
+    rt.handle(neighbour_state_near(6, 7, fr.time_s - 3 * TAU - 0.1, fr, rng), clock())  # old
     until_command(rt, link, clock)
     (tick,) = [e for e in log_lines(log) if e["event"] == "tick"]
     ages = {n["id"]: n for n in tick["neighbours"]}
@@ -180,7 +158,7 @@ def test_tick_without_a_new_frame_repeats_the_last_command(onnx_policy):
     clock = FakeClock()
     rt, link, log = make_runtime(onnx_policy, clock)
     rng = np.random.default_rng(3)
-    rt.handle(frame(0, rng), clock())
+    rt.handle(random_sensor_frame(0, rng), clock())
     until_command(rt, link, clock)
     first = commands(link)[-1]
     clock.advance(TAU)  # next tick, no new frame, not yet 2 tau of silence
@@ -195,7 +173,7 @@ def test_failsafe_stops_after_two_tau_of_silence_every_tau_then_resumes_with_a_f
     rng = np.random.default_rng(4)
     for t in range(3):
         last_rx = clock()
-        rt.handle(frame(t, rng), last_rx)
+        rt.handle(random_sensor_frame(t, rng), last_rx)
         until_command(rt, link, clock)
         clock.advance(TAU - 0.25 * TAU - 0.01)
     stop_times = []
@@ -213,7 +191,7 @@ def test_failsafe_stops_after_two_tau_of_silence_every_tau_then_resumes_with_a_f
     hb = [r for r in link.sent if isinstance(r, Heartbeat)]
     assert hb[-1].status is RobotStatus.STOPPED_BY_TIMEOUT and hb[-1].role is Role.RUNTIME
     # data returns: the window restarts (contract padding, previous action stop)
-    fr = frame(3, rng)
+    fr = random_sensor_frame(3, rng)
     rt.handle(fr, clock())
     assert not rt.in_failsafe
     until_command(rt, link, clock)
@@ -241,7 +219,7 @@ def test_failsafe_timeline_stop_at_exactly_two_tau_then_every_tau_until_frames_r
         before = len(link.sent)
         if arrivals and clock() >= arrivals[0]:
             arrivals.pop(0)
-            rt.handle(frame(seq, rng), clock())
+            rt.handle(random_sensor_frame(seq, rng), clock())
             seq += 1
         else:
             rt.poll(clock())
@@ -270,9 +248,9 @@ def test_stale_missing_and_poseless_neighbours_are_the_absent_encoding(onnx_poli
     clock = FakeClock()
     rt, link, _ = make_runtime(onnx_policy, clock)
     rng = np.random.default_rng(5)
-    fr = frame(20, rng)
+    fr = random_sensor_frame(20, rng)
     rt.handle(fr, clock())
-    rt.handle(state_near(4, 1, fr.time_s - 1.0, fr, rng), clock())  # far too old
+    rt.handle(neighbour_state_near(4, 1, fr.time_s - 1.0, fr, rng), clock())  # far too old
     until_command(rt, link, clock)
     alone = Expected(onnx_policy)
     alone.step(fr, [], [])
@@ -282,7 +260,7 @@ def test_stale_missing_and_poseless_neighbours_are_the_absent_encoding(onnx_poli
     # no pose: no neighbour geometry and no state broadcast
     blind = SensorFrame(ROBOT, 21, fr.time_s + TAU, fr.readings_m, (0.0, 0.0, 0.0), pose_valid=False)
     rt.handle(blind, clock())
-    rt.handle(state_near(4, 21, blind.time_s, fr, rng), clock())
+    rt.handle(neighbour_state_near(4, 21, blind.time_s, fr, rng), clock())
     assert not any(isinstance(r, NeighbourState) for r in until_command(rt, link, clock))
     assert rt.window[-1, nb["neighbour1_distance"]] == 1.0
 
@@ -292,11 +270,11 @@ def test_frame_seq_going_back_is_a_firmware_restart_and_resets_the_window(onnx_p
     rt, link, _ = make_runtime(onnx_policy, clock)
     rng = np.random.default_rng(6)
     for t in (40, 41):
-        rt.handle(frame(t, rng), clock())
+        rt.handle(random_sensor_frame(t, rng), clock())
         until_command(rt, link, clock)
-    rt.handle(frame(41, rng), clock())  # duplicate
+    rt.handle(random_sensor_frame(41, rng), clock())  # duplicate
     assert rt.stats.frames_old == 1
-    fr = frame(0, rng)
+    fr = random_sensor_frame(0, rng)
     rt.handle(fr, clock())
     until_command(rt, link, clock)
     action, window = Expected(onnx_policy).step(fr, [], [])
@@ -310,7 +288,7 @@ def test_max_ticks_stops_the_loop(onnx_policy):
     rng = np.random.default_rng(7)
     for t in range(2):
         assert not rt.stopping
-        rt.handle(frame(t, rng), clock())
+        rt.handle(random_sensor_frame(t, rng), clock())
         until_command(rt, link, clock)
     assert rt.stopping and rt.stats.ticks == 2
 
@@ -319,9 +297,9 @@ def test_tick_log_is_one_json_object_per_line_with_inputs_action_latency_and_lin
     clock = FakeClock()
     rt, link, log = make_runtime(onnx_policy, clock)
     rng = np.random.default_rng(8)
-    fr = frame(5, rng)
+    fr = random_sensor_frame(5, rng)
     rt.handle(fr, clock())
-    rt.handle(state_near(9, 5, fr.time_s, fr, rng), clock())
+    rt.handle(neighbour_state_near(9, 5, fr.time_s, fr, rng), clock())
     until_command(rt, link, clock)
     rt.close()
     entries = log_lines(log)
@@ -343,8 +321,8 @@ def test_with_a_neighbour_link_states_go_there_heartbeats_go_on_both_at_1_hz(onn
     start = clock()
     t = 0
     while clock() < start + 3.5:
-        rt.handle(frame(t, rng), clock())
-        rt.handle(state_near(4, t, t * TAU, frame(t, rng), rng), clock(), from_link="neighbour")
+        rt.handle(random_sensor_frame(t, rng), clock())
+        rt.handle(neighbour_state_near(4, t, t * TAU, random_sensor_frame(t, rng), rng), clock(), from_link="neighbour")
         t += 1
         until_command(rt, firmware, clock)
         clock.advance(TAU - 0.25 * TAU - 0.01)
@@ -364,22 +342,22 @@ def test_lockstep_acts_on_the_marker_with_the_newest_state_of_each_neighbour_age
     expected = Expected(onnx_policy)
     last_of_2 = None  # (state, tick sent): robot 2 talks every other round
     for t in range(1, 9):
-        fr = frame(t, rng, time_s=round(t * TAU, 3))
+        fr = random_sensor_frame(t, rng, time_s=round(t * TAU, 3))
         rt.handle(fr, clock())
         assert link.sent[-1] == NeighbourState(ROBOT, t, fr.time_s, fr.pose, fr.readings_m)
         # robot 7 served with a latency of t-1 ticks; robot 8 always 3 ticks late: stale, as
         # in the twin (3 * 0.2 > 0.6), also at t = 7 where the millisecond times differ by
         # 1.4 - 0.8 = 0.5999999999999999
-        arriving = [state_near(7, 1, round(1 * TAU, 3), fr, rng)]
+        arriving = [neighbour_state_near(7, 1, round(1 * TAU, 3), fr, rng)]
         used, lat = [arriving[0]], [t - 1]
         if t % 2:
-            last_of_2 = (state_near(2, t, fr.time_s, fr, rng), t)
+            last_of_2 = (neighbour_state_near(2, t, fr.time_s, fr, rng), t)
             arriving.append(last_of_2[0])
         if last_of_2 is not None:  # a round without robot 2's message keeps its last state, one tick older
             used.append(last_of_2[0])
             lat.append(t - last_of_2[1])
         if t >= 3:
-            arriving.append(state_near(8, t - 3, round((t - 3) * TAU, 3), fr, rng))
+            arriving.append(neighbour_state_near(8, t - 3, round((t - 3) * TAU, 3), fr, rng))
             used.append(arriving[-1])
             lat.append(3)
         for s in arriving:
@@ -401,7 +379,7 @@ def test_lockstep_acts_without_marker_after_the_timeout_and_has_no_silence_fails
     clock = FakeClock()
     rt, link, _ = make_runtime(onnx_policy, clock, lockstep=True, lockstep_timeout_s=0.7)
     rng = np.random.default_rng(10)
-    rt.handle(frame(0, rng), clock())
+    rt.handle(random_sensor_frame(0, rng), clock())
     clock.advance(0.69)
     rt.poll(clock())
     assert not commands(link)
@@ -484,16 +462,16 @@ def test_lockstep_handshake_over_a_real_link_matches_the_contract_and_policy(ben
     expected = Expected(onnx_policy)
     sensitive = 0
     for t in range(5):
-        fr = frame(t, rng, time_s=round(t * TAU, 3))
+        fr = random_sensor_frame(t, rng, time_s=round(t * TAU, 3))
         bridge.send(fr)
         got = bridge.quantise(fr)
         state = bench.expect(NeighbourState)
         assert state == bridge.quantise(NeighbourState(ROBOT, t, got.time_s, got.pose, got.readings_m))
         # relayed states (source = the original sender): 4 fresh, 6 two ticks late, 2 too old
         relayed = [
-            state_near(4, t, got.time_s, got, rng),
-            state_near(6, max(0, t - 2), round(max(0, t - 2) * TAU, 3), got, rng),
-            state_near(2, 0, 0.0, got, rng) if t >= 4 else None,
+            neighbour_state_near(4, t, got.time_s, got, rng),
+            neighbour_state_near(6, max(0, t - 2), round(max(0, t - 2) * TAU, 3), got, rng),
+            neighbour_state_near(2, 0, 0.0, got, rng) if t >= 4 else None,
         ]
         relayed = [s for s in relayed if s is not None]
         if t == 2:
@@ -534,14 +512,14 @@ def test_failsafe_over_udp_a_stop_follows_silent_firmware_and_commands_resume_wi
         if seq:
             time.sleep(TAU)
         last_sent = time.monotonic()  # read before sending: the runtime cannot have the frame earlier
-        bridge.send(frame(seq, rng))
+        bridge.send(random_sensor_frame(seq, rng))
     first = bench.expect(WheelCommand, 2.5, where=lambda c: c.action == -1 and c.seq == 4)
     waited = time.monotonic() - last_sent
     assert first.is_stop
     assert 2 * TAU <= waited <= 2.5, f"the first stop came {waited:.3f} s after the last SensorFrame"
     bench.expect(WheelCommand, 2.0, where=lambda c: c.action == -1 and c.seq == 4)  # and it repeats
     for seq in range(5, 8):
-        bridge.send(frame(seq, rng))
+        bridge.send(random_sensor_frame(seq, rng))
         time.sleep(TAU)
     resumed = bench.expect(WheelCommand, 2.0, where=lambda c: c.seq >= 5)
     assert resumed.action >= 0, "normal commands must resume when frames return"
@@ -558,17 +536,17 @@ def test_signing_unsigned_or_forged_frames_and_markers_are_never_acted_on(bench_
     ]
     try:
         # genuine round 0 works (the test can tell acting from not acting)
-        bridge.send(frame(0, rng))
+        bridge.send(random_sensor_frame(0, rng))
         bench.expect(NeighbourState)
         bridge.send(Heartbeat(ROBOT, 0, Role.BRIDGE))
         assert bench.expect(WheelCommand).seq == 0
         # forged SensorFrames: no NeighbourState, no WheelCommand
         for attacker in attackers:
-            attacker.send(frame(1, rng))
+            attacker.send(random_sensor_frame(1, rng))
             attacker.send(Heartbeat(ROBOT, 1, Role.BRIDGE))
         bench.nothing((NeighbourState, WheelCommand), 0.5)
         # a genuine frame, then forged markers: the runtime keeps waiting for the real one
-        bridge.send(frame(1, rng))
+        bridge.send(random_sensor_frame(1, rng))
         assert bench.expect(NeighbourState).seq == 1
         for attacker in attackers:
             attacker.send(Heartbeat(ROBOT, 1, Role.BRIDGE))
@@ -591,7 +569,7 @@ def test_signing_in_real_time_unsigned_frames_only_ever_get_the_failsafe_stop(be
         seen: list[WheelCommand] = []
         t = 0
         while time.monotonic() < deadline:
-            attacker.send(frame(t, rng))
+            attacker.send(random_sensor_frame(t, rng))
             t += 1
             r = bench.bridge.recv(TAU)
             if isinstance(r, WheelCommand):

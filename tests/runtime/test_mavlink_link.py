@@ -42,6 +42,7 @@ from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
 from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.runtime.link_pairs_mavlink import make_udp_pair
 from tests.support.network import free_udp_port
+from tests.support.wire import split_mavlink_frames
 
 ROBOT = 3
 INF = math.inf
@@ -51,20 +52,10 @@ def f32(x: float) -> float:
     return float(np.float32(x))
 
 
-def split_frames(datagram: bytes) -> list[bytes]:
-    """The MAVLink 2 frames of one datagram, by their length bytes."""
-    frames, pos = [], 0
-    while pos < len(datagram):
-        size = 10 + datagram[pos + 1] + 2 + (13 if datagram[pos + 2] & 1 else 0)
-        frames.append(datagram[pos : pos + size])
-        pos += size
-    return frames
-
-
 def stock_messages(datagram: bytes) -> list[Any]:
     """Decode with pymavlink's own common dialect (what MAVProxy/QGC-style tools would see)."""
     parser = common.MAVLink(None)
-    return [m for f in split_frames(datagram) for m in (parser.parse_buffer(f) or [])]
+    return [m for f in split_mavlink_frames(datagram) for m in (parser.parse_buffer(f) or [])]
 
 
 def frame_of(record_datagram: bytes, name: str) -> Any:
@@ -245,7 +236,7 @@ def test_quantise_predicts_exactly_what_the_receiver_decodes(seq, time_ms, readi
 # ---- completeness and loss -----------------------------------------------------------------------
 def test_a_sensor_frame_with_missing_distance_sensors_is_not_delivered(udp) -> None:
     injector = MavlinkCodec("firmware", ROBOT)  # same robot, same firmware component, its own header seqs
-    frames = split_frames(injector.encode(SENSOR))
+    frames = split_mavlink_frames(injector.encode(SENSOR))
     assert len(frames) == 11
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
         raw.sendto(b"".join(frames[:2] + frames[4:]), udp.runtime.local_address)  # ps2 and ps3 missing
@@ -257,7 +248,7 @@ def test_a_sensor_frame_with_missing_distance_sensors_is_not_delivered(udp) -> N
 
 def test_a_sensor_frame_without_its_end_marker_is_not_delivered() -> None:
     fw, rt = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT)
-    frames = split_frames(fw.encode(SENSOR))
+    frames = split_mavlink_frames(fw.encode(SENSOR))
     assert rt.decode(b"".join(frames[:-1])) is None
     second = fw.encode(SensorFrame(ROBOT, 8, 13.0, (0.2,) * 8, (0.0, 0.0, 0.0)))
     assert rt.feed(second)[-1] == SensorFrame(ROBOT, 8, 13.0, (0.2,) * 8, (0.0, 0.0, 0.0))
@@ -437,7 +428,7 @@ def test_a_stream_of_pure_noise_keeps_a_bounded_buffer() -> None:
     noise = bytes(rng.integers(0, 256, 200_000, dtype=np.uint8))
     out = [item for k in range(0, len(noise), 64) for item in runtime.feed(noise[k : k + 64])]
     assert out and all(isinstance(o, MalformedFrame) for o in out)
-    assert len(runtime._buf) <= 2 * 280 + 64
+    assert runtime.framer.buffered <= 2 * 280 + 64
 
 
 def test_serial_links_reassemble_frames_split_across_reads_and_skip_line_noise(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -11,7 +11,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import onnx
 import pytest
 
@@ -19,16 +18,13 @@ from runtime.cli import main
 from runtime.protocol import sil_firmware_address
 from runtime.contract import CONTRACT_V1
 from runtime.links import open_link
-from runtime.messages import Heartbeat, Role, SensorFrame, WheelCommand
+from runtime.messages import Heartbeat, Role, WheelCommand
 from tests.support.network import udp_port_is_free
+from tests.support.records import sensor_frame
 
 ROBOT = 3
 TAU = CONTRACT_V1.tau_s
 SCRIPT = str(Path(sys.executable).parent / "swarm-runtime")
-
-
-def sensor_frame(seq: int) -> SensorFrame:
-    return SensorFrame(ROBOT, seq, round(seq * TAU, 3), (0.12, np.inf, 0.3, 0.05, np.inf, 0.45, 0.2, 0.33), (0.25, -0.5, 1.0))
 
 
 @pytest.fixture
@@ -113,7 +109,7 @@ def _feeder(bridge, frames: int, stop: threading.Event, received: list) -> None:
     next_send = time.monotonic()
     while not stop.is_set():
         if t < frames and time.monotonic() >= next_send:
-            bridge.send(sensor_frame(t))
+            bridge.send(sensor_frame(t, ROBOT))
             t += 1
             next_send += TAU
         r = bridge.recv(0.02)
@@ -165,7 +161,7 @@ def test_signal_sends_stop_exits_0_leaves_no_port_bound_and_loses_no_log_line(po
         assert hb.role is Role.RUNTIME and hb.robot_id == ROBOT
         runtime_port = bridge.peer[1]
         for t in range(4):
-            bridge.send(sensor_frame(t))
+            bridge.send(sensor_frame(t, ROBOT))
             end = time.monotonic() + TAU
             while (left := end - time.monotonic()) > 0:
                 r = bridge.recv(left)

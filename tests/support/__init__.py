@@ -8,6 +8,9 @@ Modules (everything is also importable from ``tests.support`` itself):
 * :mod:`tests.support.network`    :func:`free_udp_port`, :func:`udp_port_is_free`;
 * :mod:`tests.support.policies`   the test policy: :func:`make_test_model` (seeded, untrained, exported
   like a shipped model), :func:`make_test_network`, :func:`export_test_network`;
+* :mod:`tests.support.records`    record builders on the wire grids: :func:`random_sensor_frame`,
+  :func:`neighbour_state_near`, :func:`sensor_frame`, :func:`on_reading_grid`, :func:`as_float32`;
+* :mod:`tests.support.wire`       :func:`split_mavlink_frames`;
 * :mod:`tests.support.logs`       :func:`read_jsonl` / :func:`parse_jsonl` for tick logs;
 * :mod:`tests.support.processes`  :class:`Processes` a test starts and the leak check
   (:func:`tagged_processes`, :func:`assert_nothing_left_behind`);
@@ -31,7 +34,16 @@ from tests.support.processes import (
     assert_nothing_left_behind,
     tagged_processes,
 )
+from tests.support.records import (
+    TEST_ROBOT,
+    as_float32,
+    neighbour_state_near,
+    on_reading_grid,
+    random_sensor_frame,
+    sensor_frame,
+)
 from tests.support.rig import Firmware, Rig, firmware, observe_sensor_frames
+from tests.support.wire import split_mavlink_frames
 
 __all__ = [
     "FakeClock",
@@ -52,8 +64,15 @@ __all__ = [
     "UsedPorts",
     "assert_nothing_left_behind",
     "tagged_processes",
+    "TEST_ROBOT",
+    "as_float32",
+    "neighbour_state_near",
+    "on_reading_grid",
+    "random_sensor_frame",
+    "sensor_frame",
     "Firmware",
     "Rig",
     "firmware",
     "observe_sensor_frames",
+    "split_mavlink_frames",
 ]
