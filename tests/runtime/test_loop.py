@@ -1,8 +1,9 @@
 """The per-robot control loop: contract windows, lockstep handshake, failsafes, signing, logs.
 
-Unit tests step :class:`runtime.loop.RobotRuntime` by hand (in-memory link, hand-moved
-clock); the others run it in a thread against real links (MAVLink over UDP, virtual CAN)
-with a scripted fake bridge on the other end.
+Unit tests step :class:`runtime.loop.RobotRuntime` by hand (a ``memory:`` link whose
+recorder sees what it sends, a hand-moved clock); the others run it in a thread against
+real links (MAVLink over UDP, virtual CAN, a memory channel) with a scripted fake bridge
+on the other end.
 """
 
 from __future__ import annotations
@@ -424,10 +425,14 @@ def _mavlink_pair(key: bytes | None = None) -> tuple[Link, Link]:
     return bridge, runtime
 
 
-def _can_pair() -> tuple[Link, Link]:
-    channel = f"can:virtual:loop-{uuid.uuid4().hex}"
+def _bus_pair(scheme: str) -> tuple[Link, Link]:
+    """A bridge and a runtime link on a fresh python-can virtual bus or memory channel."""
+    channel = f"{scheme}:loop-{uuid.uuid4().hex}"
     bridge = open_link(channel, role="bridge")
     return bridge, open_link(channel, robot_id=ROBOT, role="runtime")
+
+
+_BUS_SCHEMES = {"can": "can:virtual", "memory": "memory"}
 
 
 @pytest.fixture
@@ -435,7 +440,7 @@ def bench_factory(onnx_policy) -> Iterator:
     made: list[Bench] = []
 
     def make(transport: str = "mavlink", key: bytes | None = None, **config) -> Bench:
-        bridge, link = _mavlink_pair(key) if transport == "mavlink" else _can_pair()
+        bridge, link = _mavlink_pair(key) if transport == "mavlink" else _bus_pair(_BUS_SCHEMES[transport])
         rt = RobotRuntime(RuntimeConfig(ROBOT, **config), onnx_policy, link, tick_log=io.StringIO())
         thread = threading.Thread(target=rt.run, daemon=True)
         bench = Bench(rt, bridge, thread)
@@ -454,7 +459,7 @@ def bench_factory(onnx_policy) -> Iterator:
         assert not bench.thread.is_alive()
 
 
-@pytest.mark.parametrize("transport", ["mavlink", "can"])
+@pytest.mark.parametrize("transport", ["mavlink", "can", "memory"])
 def test_lockstep_handshake_over_a_real_link_matches_the_contract_and_policy(bench_factory, onnx_policy, transport):
     bench = bench_factory(transport, lockstep=True)
     bridge = bench.bridge
