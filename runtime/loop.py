@@ -19,21 +19,25 @@ Who does what:
 
 One tick in real time, SensorFrame bytes to WheelCommand bytes:
 
-1. ``RobotRuntime._receive`` (a receive thread): the link decodes the bytes into a
-   SensorFrame, queued with its arrival time; :meth:`RobotRuntime.run` hands it to ``handle``.
+1. ``_Receivers._receive`` (a receive thread): the link decodes the bytes into a SensorFrame,
+   queued with its arrival time; :meth:`RobotRuntime.run` takes it out and calls ``handle``.
 2. ``RobotRuntime._on_frame``: a new seq is accepted and given to
    ``RealtimeTrigger.on_frame``, which keeps it as the frame to act on.
-3. ``RealtimeTrigger._tick`` (from :meth:`RobotRuntime.poll` when the tick is due).
+3. ``RealtimeTrigger._tick``, when :meth:`RobotRuntime.poll` finds the tick due.
 4. ``RobotRuntime._act``: ``build_robot_step`` -> observation window -> policy -> guard ->
    WheelCommand;
 5. ``RobotRuntime._send``: the link encodes the WheelCommand into bytes.  Only then does
-   ``_act`` broadcast the NeighbourState (through the trigger's ``command_sent``) and write
-   the tick log line.
+   ``_act`` broadcast the NeighbourState (the trigger's ``command_sent``) and write the
+   tick log line.
 
-One tick in lockstep: steps 1 and 2 as above, but ``LockstepTrigger.on_frame`` sends the
-NeighbourState at once (the bridge's round waits for it); the round marker takes the same
-way in (``_receive``, then ``handle`` -> ``LockstepTrigger.on_bridge_heartbeat``), which calls
-``_act`` and ``_send`` (or ``LockstepTrigger.poll`` does after the timeout).
+One tick in lockstep:
+
+1. ``_Receivers._receive``, as above.
+2. ``RobotRuntime._on_frame``: accepted, given to ``LockstepTrigger.on_frame``, which sends
+   the NeighbourState at once (the bridge's round waits for it) and waits for the marker.
+3. ``LockstepTrigger.on_bridge_heartbeat``: the round marker (received as in 1, handed on
+   by ``handle``); or ``LockstepTrigger.poll`` after the timeout.
+4. ``RobotRuntime._act``, 5. ``RobotRuntime._send``, as above (no broadcast after it).
 
 Nothing a peer sends can raise out of :meth:`RobotRuntime.handle` (defects are logged and
 counted in :class:`RuntimeStats`).
@@ -278,16 +282,10 @@ class RobotRuntime:
         links = {"firmware": firmware_link, **({"neighbour": neighbour_link} if neighbour_link is not None else {})}
         self._tick_log = _TickLog(tick_log, config.robot_id, now, self.stats, links, self.log)
         self._next_heartbeat_s = now
+        self._neighbours = NeighbourTable(config.robot_id, config.tau_s, whole_tick_ages=config.lockstep)
         actions = TickActions(self._act, self._repeat_last_command, self.send_stop, self._broadcast_state,
                               self._restart_window)
-        self._neighbours = NeighbourTable(config.robot_id, config.tau_s, whole_tick_ages=config.lockstep)
-        self._trigger: Trigger
-        if config.lockstep:
-            self._trigger = LockstepTrigger(actions, self.stats, self.log, robot_id=config.robot_id,
-                                            timeout_s=config.lockstep_timeout_s)
-        else:
-            self._trigger = RealtimeTrigger(actions, self._neighbours, self.stats, self.log, clock, tau_s=config.tau_s,
-                                            failsafe_after_s=config.failsafe_after_s, start_s=now)
+        self._trigger = _make_trigger(config, actions, self._neighbours, self.stats, self.log, clock, now)
         self._stopping = False
         self._closed = False
         self._receivers = _Receivers(links, self.stats, self.log, clock, lambda: self._stopping, config.robot_id)
@@ -452,7 +450,7 @@ class RobotRuntime:
 
     def _act(self, arrival: FrameArrival, now: float, *, trigger: str, trigger_rx_s: float,
              neighbours: list[NeighbourState] | None = None) -> WheelCommand:
-        """One policy step on ``arrival``'s frame: features, window, policy, guard, WheelCommand, then the state."""
+        """One policy step on ``arrival``'s frame: features, window, policy, guard, WheelCommand, then ``command_sent``."""
         c = self.contract
         frame = arrival.frame
         t0 = time.perf_counter()
@@ -540,6 +538,15 @@ class RobotRuntime:
         self._next_heartbeat_s += self.config.heartbeat_period_s
         if self._next_heartbeat_s <= now:
             self._next_heartbeat_s = now + self.config.heartbeat_period_s
+
+
+def _make_trigger(config: RuntimeConfig, actions: TickActions, neighbours: NeighbourTable, stats: RuntimeStats,
+                  log: logging.Logger, clock: Callable[[], float], start_s: float) -> Trigger:
+    """The mode's trigger.  With the neighbour table's age rule, the only place the loop reads ``config.lockstep``."""
+    if config.lockstep:
+        return LockstepTrigger(actions, stats, log, robot_id=config.robot_id, timeout_s=config.lockstep_timeout_s)
+    return RealtimeTrigger(actions, neighbours, stats, log, clock, tau_s=config.tau_s,
+                           failsafe_after_s=config.failsafe_after_s, start_s=start_s)
 
 
 def _tick_inputs(frame: SensorFrame, states: list[NeighbourState], ages_s: np.ndarray, step: RobotStep,
