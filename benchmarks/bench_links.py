@@ -45,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.links import MalformedFrame, open_link  # noqa: E402
 from runtime.links import can_codec as codec  # noqa: E402
-from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand  # noqa: E402
+from runtime.messages import HEARTBEAT_ROLES, Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand  # noqa: E402
 
 TICK_HZ = 5.0
 HEARTBEAT_HZ = 1.0
@@ -282,7 +282,7 @@ def _random_record(rng: random.Random) -> object:
         return NeighbourState(rid, seq, rng.uniform(0, 1e5), pose, tuple(dist() for _ in range(8)))
     if kind == 2:
         return WheelCommand(rid, seq, rng.uniform(-1, 1), rng.uniform(-20, 20), rng.randint(-1, 127))
-    return Heartbeat(rid, seq, rng.choice(list(Role)), rng.choice(list(RobotStatus)))
+    return Heartbeat(rid, seq, rng.choice(list(HEARTBEAT_ROLES)), rng.choice(list(RobotStatus)))
 
 
 def can_fuzz(inputs: int, seed: int) -> bool:

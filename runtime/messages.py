@@ -25,6 +25,7 @@ __all__ = [
     "NeighbourState",
     "Heartbeat",
     "Role",
+    "HEARTBEAT_ROLES",
     "Record",
     "MAX_ROBOT_ID",
     "BROADCAST_ID",
@@ -59,19 +60,61 @@ class RobotStatus(enum.IntEnum):
 
 
 class Role(enum.IntEnum):
-    """Who sends a Heartbeat."""
+    """Who is at one end of a link -- and, in a Heartbeat, who sent it.
 
-    FIRMWARE = 0
-    RUNTIME = 1
-    BRIDGE = 2
+    The one role vocabulary of the project.  Every transport opens a link *as* a role
+    (``open_link(address, role="runtime")``; the lower-case :attr:`label` is how options
+    and command lines spell it), and the role decides what the link delivers.  A
+    transport may support a subset (MAVLink has no ``monitor``).  Only
+    :data:`HEARTBEAT_ROLES` send Heartbeats; the numeric values are the Heartbeat's and
+    are never written on a wire (CAN carries a Heartbeat's role in its message type,
+    MAVLink in HEARTBEAT.type).
+    """
+
+    FIRMWARE = 0  # the robot's microcontroller (wheels, sensors), or the bridge playing it
+    RUNTIME = 1  # the per-robot runtime (the policy) on its firmware link
+    BRIDGE = 2  # the SIL bridge, speaking for every robot
+    NEIGHBOUR = 3  # a runtime's neighbour channel: other robots' NeighbourStates and Heartbeats
+    MONITOR = 4  # a listener that takes every record (diagnostics, probes)
+
+    @property
+    def label(self) -> str:
+        """The spelling in link options and on command lines: ``"runtime"``, ``"neighbour"``..."""
+        return self.name.lower()
+
+    @property
+    def needs_robot_id(self) -> bool:
+        """False for the roles that speak for, or listen to, every robot (bridge, monitor)."""
+        return self not in (Role.BRIDGE, Role.MONITOR)
+
+    @classmethod
+    def parse(cls, value: "Role | str") -> "Role":
+        """``value`` as a Role: a member, or a member's :attr:`label`; ValueError for anything else."""
+        if isinstance(value, cls):
+            return value
+        for role in cls:
+            if value == role.label:
+                return role
+        raise ValueError(f"no role is spelled {value!r}; roles: {', '.join(r.label for r in cls)}")
 
 
-def _enum(kind: type[enum.IntEnum], name: str, value: int) -> enum.IntEnum:
+#: The roles that send Heartbeats (the values a Heartbeat's ``role`` may take).
+HEARTBEAT_ROLES: tuple[Role, ...] = (Role.FIRMWARE, Role.RUNTIME, Role.BRIDGE)
+
+
+def _enum(
+    kind: type[enum.IntEnum], name: str, value: int, allowed: tuple[enum.IntEnum, ...] | None = None
+) -> enum.IntEnum:
+    """``value`` as a member of ``kind`` (of ``allowed`` only, when given); MessageError listing them if not."""
+    members = tuple(kind) if allowed is None else allowed
     try:
-        return kind(value)
+        member = kind(value)
     except ValueError:
-        valid = ", ".join(f"{m.value} ({m.name})" for m in kind)
-        raise MessageError(f"{name} must be one of {valid}; got {value!r}") from None
+        member = None
+    if member not in members:
+        valid = ", ".join(f"{m.value} ({m.name})" for m in members)
+        raise MessageError(f"{name} must be one of {valid}; got {value!r}")
+    return member
 
 
 def _check_id(name: str, value: int, allow_broadcast: bool = False) -> None:
@@ -179,7 +222,7 @@ class NeighbourState:
 
 @dataclass(frozen=True)
 class Heartbeat:
-    """Both ways, 1 Hz: liveness and state."""
+    """Both ways, 1 Hz: liveness and state.  ``role`` is the sender's, one of :data:`HEARTBEAT_ROLES`."""
 
     robot_id: int
     seq: int
@@ -189,7 +232,7 @@ class Heartbeat:
     def __post_init__(self) -> None:
         _check_id("robot_id", self.robot_id)
         _check_seq(self.seq)
-        object.__setattr__(self, "role", _enum(Role, "role", self.role))
+        object.__setattr__(self, "role", _enum(Role, "role", self.role, HEARTBEAT_ROLES))
         object.__setattr__(self, "status", _enum(RobotStatus, "status", self.status))
 
 

@@ -57,6 +57,7 @@ __all__ = [
     "MsgType",
     "CanHeader",
     "CanFrame",
+    "CAN_LINK_ROLES",
     "CAN_ROLES",
     "ROLES_WITHOUT_ID",
     "CLASSIC_PAYLOAD_BYTES",
@@ -540,34 +541,38 @@ class Verdict(enum.Enum):
 
 #: role -> rules (message type, source rule, destination rule).  Source rules: "me",
 #: "others", "any", "me-or-reject" (addressed to me; any other sender is refused).
-#: Destination rules: "me", "broadcast", "any".
-_RULES: dict[str, tuple[tuple[MsgType, str, str], ...]] = {
-    "runtime": (
+#: Destination rules: "me", "broadcast", "any".  The order of the roles is the order
+#: error messages list them in.
+_RULES: dict[Role, tuple[tuple[MsgType, str, str], ...]] = {
+    Role.RUNTIME: (
         (MsgType.SENSOR_FRAME, "me", "me"),
         (MsgType.HEARTBEAT_FIRMWARE, "me", "any"),
         (MsgType.NEIGHBOUR_STATE, "others", "broadcast"),
         (MsgType.HEARTBEAT_RUNTIME, "others", "any"),
         (MsgType.HEARTBEAT_BRIDGE, "any", "any"),
     ),
-    "firmware": (
+    Role.FIRMWARE: (
         (MsgType.WHEEL_COMMAND, "me-or-reject", "me"),
         (MsgType.HEARTBEAT_RUNTIME, "me", "any"),
     ),
-    "neighbour": (
+    Role.NEIGHBOUR: (
         (MsgType.NEIGHBOUR_STATE, "others", "broadcast"),
         (MsgType.HEARTBEAT_RUNTIME, "others", "any"),
     ),
-    "bridge": (
+    Role.BRIDGE: (
         (MsgType.WHEEL_COMMAND, "any", "any"),
         (MsgType.NEIGHBOUR_STATE, "any", "any"),
         (MsgType.HEARTBEAT_RUNTIME, "any", "any"),
     ),
-    "monitor": tuple((t, "any", "any") for t in MsgType),
+    Role.MONITOR: tuple((t, "any", "any") for t in MsgType),
 }
-#: Roles a CAN link can take; each decides which records the endpoint accepts.
-CAN_ROLES: tuple[str, ...] = tuple(_RULES)
-#: Roles that need no robot id of their own.
-ROLES_WITHOUT_ID = frozenset({"bridge", "monitor"})
+#: The roles a CAN endpoint can take (every :class:`~runtime.messages.Role`); each decides
+#: which records the endpoint accepts.
+CAN_LINK_ROLES: tuple[Role, ...] = tuple(_RULES)
+#: The same roles as users spell them (``role="runtime"``), for option checks and messages.
+CAN_ROLES: tuple[str, ...] = tuple(role.label for role in CAN_LINK_ROLES)
+#: Spellings of the roles that need no robot id of their own (:attr:`Role.needs_robot_id`).
+ROLES_WITHOUT_ID = frozenset(role.label for role in CAN_LINK_ROLES if not role.needs_robot_id)
 
 
 def _rule_verdict(rule: tuple[MsgType, str, str], header: CanHeader, me: int | None) -> Verdict | None:
@@ -587,16 +592,16 @@ def _rule_verdict(rule: tuple[MsgType, str, str], header: CanHeader, me: int | N
     return Verdict.ACCEPT
 
 
-def screen(role: str, robot_id: int | None, header: CanHeader) -> Verdict:
-    """What an endpoint of ``role`` with ``robot_id`` does with a frame of ``header``."""
-    for rule in _RULES[role]:
+def screen(role: Role | str, robot_id: int | None, header: CanHeader) -> Verdict:
+    """What an endpoint of ``role`` (a Role or its label) with ``robot_id`` does with a frame of ``header``."""
+    for rule in _RULES[Role.parse(role)]:
         verdict = _rule_verdict(rule, header, robot_id)
         if verdict is not None:
             return verdict
     return Verdict.IGNORE
 
 
-def acceptance_filters(role: str, robot_id: int | None) -> list[dict[str, int | bool]]:
+def acceptance_filters(role: Role | str, robot_id: int | None) -> list[dict[str, int | bool]]:
     """python-can ``can_filters`` that pass every frame :func:`screen` may accept or reject.
 
     Masks cover the type, the reserved bits and the fields a rule pins (source "me",
@@ -604,7 +609,7 @@ def acceptance_filters(role: str, robot_id: int | None) -> list[dict[str, int | 
     last word.  On SocketCAN the kernel applies them, elsewhere python-can does.
     """
     filters: list[dict[str, int | bool]] = []
-    for kind, src_rule, dest_rule in _RULES[role]:
+    for kind, src_rule, dest_rule in _RULES[Role.parse(role)]:
         can_id = int(kind) << _TYPE_SHIFT
         mask = _TYPE_MASK | _RESERVED_MASK
         if src_rule == "me" and robot_id is not None:

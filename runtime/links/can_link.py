@@ -50,7 +50,7 @@ from runtime.errors import ConfigError, check_known_keys
 from runtime.links import can_codec as codec
 from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
 from runtime.protocol import CAN_UDP_GROUP, CAN_UDP_PORT
-from runtime.messages import MAX_ROBOT_ID, Heartbeat, NeighbourState, Record, SensorFrame, WheelCommand
+from runtime.messages import MAX_ROBOT_ID, Heartbeat, NeighbourState, Record, Role, SensorFrame, WheelCommand
 
 __all__ = ["CanLink", "CanLinkOptions", "CanAddress", "parse_can_address", ]
 
@@ -67,8 +67,9 @@ class CanLinkOptions:
     """Options of a CAN link.
 
     ``robot_id``: this endpoint's robot (1..250); required except for roles
-    ``bridge`` and ``monitor``.  ``role`` decides what the link accepts (see
-    :func:`runtime.links.can_codec.screen` and the protocol document):
+    ``bridge`` and ``monitor``.  ``role`` (a :class:`~runtime.messages.Role`, or its
+    label as users type it: ``"runtime"``; stored as the Role) decides what the link
+    accepts (see :func:`runtime.links.can_codec.screen` and the protocol document):
 
     * ``runtime``  SensorFrame and firmware Heartbeat of its own robot, NeighbourState
       and runtime Heartbeats of other robots, bridge Heartbeats;
@@ -86,7 +87,7 @@ class CanLinkOptions:
     """
 
     robot_id: int | None = None
-    role: str = "runtime"
+    role: Role = Role.RUNTIME
     fd: bool = False
     bitrate: int | None = None
     data_bitrate: int | None = None
@@ -98,12 +99,17 @@ class CanLinkOptions:
     contract: Contract = CONTRACT_V1
 
     def __post_init__(self) -> None:
-        if self.role not in codec.CAN_ROLES:
+        try:
+            role = Role.parse(self.role)
+        except ValueError:
+            role = None
+        if role not in codec.CAN_LINK_ROLES:
             raise ConfigError(f"CAN link role must be one of {', '.join(codec.CAN_ROLES)}; got {self.role!r}")
+        object.__setattr__(self, "role", role)
         rid = self.robot_id
         if rid is None:
-            if self.role not in codec.ROLES_WITHOUT_ID:
-                raise ConfigError(f"CAN link role {self.role!r} needs robot_id (1..{MAX_ROBOT_ID})")
+            if role.needs_robot_id:
+                raise ConfigError(f"CAN link role {role.label!r} needs robot_id (1..{MAX_ROBOT_ID})")
         elif not isinstance(rid, int) or isinstance(rid, bool) or not 1 <= rid <= MAX_ROBOT_ID:
             raise ConfigError(f"robot_id must be an integer in 1..{MAX_ROBOT_ID}; got {rid!r}")
         if not isinstance(self.fd, bool):
@@ -237,7 +243,9 @@ class CanLink(Link):
         except Exception as exc:  # python-can raises OSError, CanError, ValueError, ImportError...
             self._closed = True
             raise _open_failure(address, self.target, exc) from exc
-        log.debug("%s: open as %s robot %s (%s)", address, opts.role, opts.robot_id, "FD" if opts.fd else "classic")
+        log.debug(
+            "%s: open as %s robot %s (%s)", address, opts.role.label, opts.robot_id, "FD" if opts.fd else "classic"
+        )
 
     # ---- helpers ---------------------------------------------------------------------------
     @property
@@ -245,7 +253,7 @@ class CanLink(Link):
         return self.options.robot_id
 
     @property
-    def role(self) -> str:
+    def role(self) -> Role:
         return self.options.role
 
     @property
@@ -258,7 +266,7 @@ class CanLink(Link):
 
     def _check_identity(self, record: Record) -> None:
         me = self.options.robot_id
-        if me is None or self.options.role in codec.ROLES_WITHOUT_ID:
+        if me is None or not self.options.role.needs_robot_id:
             return
         if isinstance(record, (SensorFrame, NeighbourState, Heartbeat)) and record.robot_id != me:
             raise ConfigError(

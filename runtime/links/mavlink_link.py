@@ -9,8 +9,9 @@ Address forms (``open_link(address, robot_id=3, role="runtime", signing_key=key)
     mavlink:serial:<device>:<baud>         serial port (needs ``pip install pyserial``)
 
 Options: ``robot_id`` (= MAVLink system id; optional only for ``role="bridge"``),
-``role`` (``runtime``, ``firmware``, ``bridge``, ``neighbour``: component id and what
-is delivered, see :class:`~runtime.links.mavlink_codec.LinkRole`), ``signing_key``
+``role`` (a :class:`~runtime.messages.Role` or its label: ``runtime``, ``firmware``,
+``bridge``, ``neighbour``; it decides the component id and what is delivered, see
+:data:`~runtime.links.mavlink_codec.MAVLINK_ROLES`), ``signing_key``
 (32 bytes) or ``signing_key_file``, ``signing_link_id``, ``interface`` (multicast:
 the IPv4 address of the interface to use, default: the kernel's choice),
 ``contract``, ``accept`` (receive filter, as every link).
@@ -45,16 +46,9 @@ from typing import Any
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, UnknownNameError
 from runtime.links.base import Link, LinkBusy, LinkClosedError, LinkError, MalformedFrame, RejectedFrame
-from runtime.links.mavlink_codec import (
-    CodecCounters,
-    Decoded,
-    LinkRole,
-    MavlinkCodec,
-    SequenceGap,
-    SigningConfig,
-    load_signing_key,
-)
-from runtime.messages import Record
+from runtime.links.mavlink_codec import CodecCounters, Decoded, MavlinkCodec, SequenceGap
+from runtime.links.mavlink_signing import SigningConfig, load_signing_key
+from runtime.messages import Record, Role
 
 __all__ = ["MavlinkLink", "MavlinkAddress", "parse_mavlink_address", "ADDRESS_FORMS"]
 
@@ -129,7 +123,7 @@ class MavlinkLink(Link):
         address: str,
         *,
         robot_id: int | None = None,
-        role: LinkRole | str = LinkRole.RUNTIME,
+        role: Role | str = Role.RUNTIME,
         signing_key: bytes | None = None,
         signing_key_file: str | Path | None = None,
         signing_link_id: int = 0,
@@ -404,7 +398,7 @@ class MavlinkLink(Link):
         return self.codec.robot_id
 
     @property
-    def role(self) -> LinkRole:
+    def role(self) -> Role:
         return self.codec.role
 
     def quantise(self, record: Record) -> Record:

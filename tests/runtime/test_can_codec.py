@@ -15,6 +15,7 @@ from runtime.links import MalformedFrame, RejectedFrame
 from runtime.links import can_codec as codec
 from runtime.links.can_codec import CanFrame, CanHeader, MsgType, Reassembler, SequenceTracker, Verdict
 from runtime.messages import (
+    HEARTBEAT_ROLES,
     MAX_YAW_RAD,
     Heartbeat,
     NeighbourState,
@@ -292,7 +293,7 @@ any_record = st.one_of(
     st.builds(NeighbourState, robot, seq32, finite, st.tuples(finite, finite, st.floats(-12.0, 12.0)),
               st.tuples(*[distance] * 8)),
     st.builds(WheelCommand, robot, seq32, st.floats(-1.0, 1.0), st.floats(-20.0, 20.0), st.integers(-1, 127)),
-    st.builds(Heartbeat, robot, seq32, st.sampled_from(Role), st.sampled_from(RobotStatus)),
+    st.builds(Heartbeat, robot, seq32, st.sampled_from(HEARTBEAT_ROLES), st.sampled_from(RobotStatus)),
 )
 
 

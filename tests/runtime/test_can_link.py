@@ -116,6 +116,15 @@ def test_a_bridge_hears_every_robots_commands(links) -> None:
     assert sorted(bridge.recv(1.0).robot_id for _ in range(3)) == [1, 2, 3]
 
 
+def test_the_role_option_is_the_one_role_vocabulary_by_member_or_label(links) -> None:
+    address = channel()
+    assert links(address, robot_id=3, role="neighbour").role is Role.NEIGHBOUR
+    assert links(address, robot_id=3, role=Role.FIRMWARE).role is Role.FIRMWARE
+    assert links(address, role=Role.MONITOR).role is Role.MONITOR  # a monitor, like a bridge, needs no robot id
+    with pytest.raises(ConfigError, match="role 'firmware' needs robot_id"):
+        links(address, role=Role.FIRMWARE)
+
+
 def test_a_link_refuses_to_speak_for_another_robot(links) -> None:
     runtime = links(channel(), robot_id=3, role="runtime")
     with pytest.raises(ConfigError, match="SensorFrame of robot 5 sent on the link of robot 3"):

@@ -38,6 +38,7 @@ from runtime.links.mavlink_codec import (
     MavlinkCodec,
     SequenceGap,
 )
+from runtime.links.mavlink_framer import parse_message
 from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
 from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.runtime.link_pairs_mavlink import make_udp_pair
@@ -146,6 +147,39 @@ def test_the_generated_dialect_matches_swarm_xml_and_the_installed_common_dialec
         assert generated.fieldnames == [f.get("name") for f in message.findall("field")]
     for msg_id in (0, 30, 32, 84, 132):  # the standard messages used: wire-compatible with stock tools
         assert dialect.mavlink_map[msg_id].crc_extra == common.mavlink_map[msg_id].crc_extra
+
+
+def _crc_valid_frame(msgid: int, payload: bytes) -> bytes:
+    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), 0, 0, 7, ROBOT, 1, msgid & 0xFFFF, msgid >> 16)
+    crc = dialect.x25crc(header[1:] + payload)
+    crc.accumulate(bytes((dialect.mavlink_map[msgid].crc_extra,)))
+    return header + payload + struct.pack("<H", crc.crc)
+
+
+def test_parse_message_reads_every_dialect_message_as_pymavlinks_own_parser_does() -> None:
+    """The codec unpacks fields itself (the framer checked the CRC); pymavlink's parser is the reference."""
+    rng = np.random.default_rng(5)
+    for msgid, msgtype in sorted(dialect.mavlink_map.items()):
+        for length in (1, msgtype.unpacker.size // 2 + 1, msgtype.unpacker.size, 255):
+            frame = _crc_valid_frame(msgid, bytes(rng.integers(0, 256, length, dtype=np.uint8)))
+            reference = dialect.MAVLink(None).parse_buffer(frame)[0]
+            ours = parse_message(frame)
+            assert type(ours) is type(reference), (msgtype.msgname, length)
+            # repr: NaN fields compare equal, and lists, strings and floats must match exactly
+            assert [repr(getattr(ours, f)) for f in msgtype.fieldnames] == [
+                repr(getattr(reference, f)) for f in msgtype.fieldnames
+            ], (msgtype.msgname, length)
+
+
+def test_the_crc_is_checked_by_the_codec_whatever_pymavlinks_mav_ignore_crc_says(monkeypatch) -> None:
+    monkeypatch.setattr(dialect, "MAVLINK_IGNORE_CRC", 1)  # what MAV_IGNORE_CRC=1 in the environment sets
+    good = MavlinkCodec("firmware", ROBOT).encode(Heartbeat(ROBOT, 1, Role.FIRMWARE))
+    bad = bytearray(good)
+    bad[-1] ^= 0x01  # the CRC's high byte
+    runtime = MavlinkCodec("runtime", ROBOT)
+    items = runtime.feed(bytes(bad))
+    assert len(items) == 1 and isinstance(items[0], MalformedFrame)
+    assert runtime.feed(good) == [Heartbeat(ROBOT, 1, Role.FIRMWARE)]
 
 
 # ---- round trips ------------------------------------------------------------------------------
@@ -348,6 +382,21 @@ def test_options_are_checked() -> None:
         open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="pilot")
     with pytest.raises(ConfigError, match=r"unknown MAVLink link option\(s\) fd; valid: robot_id, role"):
         open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, fd=True)
+
+
+def test_the_role_is_the_one_role_vocabulary_by_member_or_label_without_monitor() -> None:
+    assert MavlinkCodec("neighbour", 4).role is Role.NEIGHBOUR
+    assert MavlinkCodec(Role.FIRMWARE, ROBOT).component_id == COMPONENT_FIRMWARE
+    assert MavlinkCodec(Role.BRIDGE).robot_id is None
+    with pytest.raises(ConfigError, match=r"role must be one of: runtime, firmware, bridge, neighbour; got 'monitor'"):
+        MavlinkCodec("monitor", ROBOT)
+    with pytest.raises(ConfigError, match="role must be one of"):
+        MavlinkCodec(Role.MONITOR, ROBOT)
+    link = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role=Role.RUNTIME)
+    try:
+        assert link.role is Role.RUNTIME
+    finally:
+        link.close()
 
 
 def test_closing_a_link_wakes_a_receiver_blocked_without_timeout() -> None:

@@ -7,6 +7,7 @@ import math
 import pytest
 
 from runtime.messages import (
+    HEARTBEAT_ROLES,
     MAX_ROBOT_ID,
     Heartbeat,
     MessageError,
@@ -144,6 +145,19 @@ def test_enum_fields_accept_values_and_list_valid_ones_when_wrong() -> None:
         sensor(status=9)
     with pytest.raises(MessageError, match=r"role must be one of 0 \(FIRMWARE\), 1 \(RUNTIME\), 2 \(BRIDGE\)"):
         heartbeat(role=5)
+
+
+def test_one_role_vocabulary_spelled_by_its_labels_and_only_senders_in_heartbeats() -> None:
+    assert [r.label for r in Role] == ["firmware", "runtime", "bridge", "neighbour", "monitor"]
+    assert all(Role.parse(r.label) is r and Role.parse(r) is r for r in Role)
+    for wrong in ("pilot", "RUNTIME", 1, None):
+        with pytest.raises(ValueError, match="firmware, runtime, bridge, neighbour, monitor"):
+            Role.parse(wrong)
+    assert [r for r in Role if not r.needs_robot_id] == [Role.BRIDGE, Role.MONITOR]
+    assert HEARTBEAT_ROLES == (Role.FIRMWARE, Role.RUNTIME, Role.BRIDGE)
+    for listener in (Role.NEIGHBOUR, Role.MONITOR):  # they listen; they send no Heartbeat of their own
+        with pytest.raises(MessageError, match=r"role must be one of 0 \(FIRMWARE\), 1 \(RUNTIME\), 2 \(BRIDGE\)"):
+            heartbeat(role=listener)
 
 
 def test_sequences_are_normalised_to_float_tuples() -> None:
