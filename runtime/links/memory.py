@@ -10,7 +10,8 @@ ports or timing of a real network::
     runtime.recv(1.0)  # -> that SensorFrame, every field exact
 
 A record sent on a channel is offered to every *other* link open on it (never back to
-its sender) and screened by the receiver's ``role`` and ``robot_id`` with the CAN bus's
+its sender) and screened by the receiver's ``role`` (a :class:`~runtime.messages.Role` or
+its label) and ``robot_id`` with the CAN bus's
 addressing rules (:func:`runtime.links.can_codec.screen`): a runtime gets its own robot's
 SensorFrames and firmware Heartbeat, other robots' NeighbourStates and runtime
 Heartbeats, and bridge Heartbeats; a firmware gets WheelCommands for its robot (from
@@ -40,7 +41,7 @@ from typing import Any
 from runtime.errors import ConfigError
 from runtime.links import can_codec
 from runtime.links.base import Link, LinkError, MalformedFrame, RejectedFrame
-from runtime.messages import MAX_ROBOT_ID, Record
+from runtime.messages import MAX_ROBOT_ID, Record, Role
 
 __all__ = ["MemoryLink", "DEFAULT_QUEUE_SIZE"]
 
@@ -91,7 +92,7 @@ class MemoryLink(Link):
         address: str,
         *,
         robot_id: int | None = None,
-        role: str = "runtime",
+        role: Role | str = Role.RUNTIME,
         queue_size: int = DEFAULT_QUEUE_SIZE,
         accept: Callable[[Record], bool] | None = None,
         **unknown: Any,
@@ -103,11 +104,15 @@ class MemoryLink(Link):
             raise ConfigError(
                 f"unknown memory link option(s) {', '.join(sorted(unknown))}; valid: {', '.join(_OPTIONS)}"
             )
-        if role not in can_codec.CAN_ROLES:
-            raise ConfigError(f"memory link role must be one of {', '.join(can_codec.CAN_ROLES)}; got {role!r}")
+        try:
+            parsed_role = Role.parse(role)
+        except ValueError:
+            raise ConfigError(
+                f"memory link role must be one of {', '.join(can_codec.CAN_ROLES)}; got {role!r}"
+            ) from None
         if robot_id is None:
-            if role not in can_codec.ROLES_WITHOUT_ID:
-                raise ConfigError(f"memory link role {role!r} needs robot_id (1..{MAX_ROBOT_ID})")
+            if parsed_role.needs_robot_id:
+                raise ConfigError(f"memory link role {parsed_role.label!r} needs robot_id (1..{MAX_ROBOT_ID})")
         elif not isinstance(robot_id, int) or isinstance(robot_id, bool) or not 1 <= robot_id <= MAX_ROBOT_ID:
             raise ConfigError(f"robot_id must be an integer in 1..{MAX_ROBOT_ID}; got {robot_id!r}")
         if not isinstance(queue_size, int) or isinstance(queue_size, bool) or queue_size < 1:
@@ -116,7 +121,7 @@ class MemoryLink(Link):
         super().__init__(address, accept=accept)
         self.channel = channel_name
         self.robot_id = robot_id
-        self.role = role
+        self.role = parsed_role
         self.queue_size = queue_size
         self._inbox: collections.deque[_Delivery] = collections.deque()
         self._arrived = threading.Condition()
