@@ -59,7 +59,6 @@ __all__ = [
     "CanFrame",
     "CAN_LINK_ROLES",
     "CAN_ROLES",
-    "ROLES_WITHOUT_ID",
     "CLASSIC_PAYLOAD_BYTES",
     "FD_PAYLOAD_BYTES",
     "body_length",
@@ -569,10 +568,8 @@ _RULES: dict[Role, tuple[tuple[MsgType, str, str], ...]] = {
 #: The roles a CAN endpoint can take (every :class:`~runtime.messages.Role`); each decides
 #: which records the endpoint accepts.
 CAN_LINK_ROLES: tuple[Role, ...] = tuple(_RULES)
-#: The same roles as users spell them (``role="runtime"``), for option checks and messages.
+#: The same roles as users spell them (``role="runtime"``), for error messages.
 CAN_ROLES: tuple[str, ...] = tuple(role.label for role in CAN_LINK_ROLES)
-#: Spellings of the roles that need no robot id of their own (:attr:`Role.needs_robot_id`).
-ROLES_WITHOUT_ID = frozenset(role.label for role in CAN_LINK_ROLES if not role.needs_robot_id)
 
 
 def _rule_verdict(rule: tuple[MsgType, str, str], header: CanHeader, me: int | None) -> Verdict | None:
