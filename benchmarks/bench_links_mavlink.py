@@ -34,7 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.links.base import MalformedFrame, RejectedFrame  # noqa: E402
 from runtime.links.dialect import swarm as dialect  # noqa: E402
-from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap, SigningConfig, signing_timestamp  # noqa: E402
+from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap  # noqa: E402
+from runtime.links.mavlink_signing import SigningConfig, signing_timestamp  # noqa: E402
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand  # noqa: E402
 from tests.support.wire import split_mavlink_frames  # noqa: E402
 

@@ -37,24 +37,8 @@ from runtime.links.base import MalformedFrame, RejectedFrame
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_assembly import PART_MESSAGE_IDS, SensorFrameAssembler
 from runtime.links.mavlink_framer import MAGIC_V2, MavlinkFramer, message_id, parse_message
-from runtime.links.mavlink_mapping import (
-    COMPONENT_BRIDGE,
-    COMPONENT_FIRMWARE,
-    COMPONENT_NEIGHBOUR,
-    COMPONENT_RUNTIME,
-    COMPONENT_TESTER,
-    ROLE_COMPONENT,
-    WHEEL_COMMAND_TYPE_MASK,
-    MavlinkMapper,
-)
-from runtime.links.mavlink_signing import (
-    MAVLINK_EPOCH_UNIX_S,
-    FrameSigner,
-    FrameVerifier,
-    SigningConfig,
-    load_signing_key,
-    signing_timestamp,
-)
+from runtime.links.mavlink_mapping import ROLE_COMPONENT, MavlinkMapper
+from runtime.links.mavlink_signing import FrameSigner, FrameVerifier, SigningConfig
 from runtime.messages import (
     BROADCAST_ID,
     MAX_ROBOT_ID,
@@ -67,22 +51,7 @@ from runtime.messages import (
     WheelCommand,
 )
 
-__all__ = [
-    "COMPONENT_FIRMWARE",
-    "COMPONENT_RUNTIME",
-    "COMPONENT_NEIGHBOUR",
-    "COMPONENT_BRIDGE",
-    "COMPONENT_TESTER",
-    "MAVLINK_ROLES",
-    "SigningConfig",
-    "SequenceGap",
-    "CodecCounters",
-    "MavlinkCodec",
-    "load_signing_key",
-    "signing_timestamp",
-    "WHEEL_COMMAND_TYPE_MASK",
-    "MAVLINK_EPOCH_UNIX_S",
-]
+__all__ = ["MAVLINK_ROLES", "SequenceGap", "CodecCounters", "MavlinkCodec", "Decoded"]
 
 log = logging.getLogger(__name__)
 

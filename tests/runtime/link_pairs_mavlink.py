@@ -23,7 +23,8 @@ from typing import Any
 
 from runtime.links import Link, open_link
 from runtime.links.dialect import swarm as dialect
-from runtime.links.mavlink_codec import MavlinkCodec, SigningConfig
+from runtime.links.mavlink_codec import MavlinkCodec
+from runtime.links.mavlink_signing import SigningConfig
 from runtime.links.mavlink_link import MavlinkLink
 from runtime.messages import Heartbeat, Role
 from tests.runtime.link_pairs import LinkPair

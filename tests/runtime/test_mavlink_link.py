@@ -31,13 +31,8 @@ from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError, UnknownNameError
 from runtime.links import LinkClosedError, LinkError, MalformedFrame, RejectedFrame, open_link
 from runtime.links.dialect import swarm as dialect
-from runtime.links.mavlink_codec import (
-    COMPONENT_FIRMWARE,
-    COMPONENT_RUNTIME,
-    WHEEL_COMMAND_TYPE_MASK,
-    MavlinkCodec,
-    SequenceGap,
-)
+from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap
+from runtime.links.mavlink_mapping import COMPONENT_FIRMWARE, COMPONENT_RUNTIME, WHEEL_COMMAND_TYPE_MASK
 from runtime.links.mavlink_framer import parse_message
 from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
 from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand

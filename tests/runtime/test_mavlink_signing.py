@@ -25,13 +25,8 @@ from runtime.errors import ConfigError
 from runtime.links import RejectedFrame, open_link
 from runtime.links.base import MalformedFrame
 from runtime.links.dialect import swarm as dialect
-from runtime.links.mavlink_codec import (
-    MavlinkCodec,
-    SequenceGap,
-    SigningConfig,
-    load_signing_key,
-    signing_timestamp,
-)
+from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap
+from runtime.links.mavlink_signing import SigningConfig, load_signing_key, signing_timestamp
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.runtime.link_pairs_mavlink import TEST_KEY, make_udp_pair
 
