@@ -42,7 +42,7 @@ def test_lockstep_sil_actions_and_trajectory_equal_the_in_process_run(link, vari
     assert s["steps"] == len(ref.actions) > 0
     assert s["actions"] == ref.actions
     np.testing.assert_array_equal(np.asarray(s["trajectory"]), np.asarray(ref.trajectory))
-    assert s["final_dt_per_robot"] == ref.final_dt_per_robot
+    assert s["final_discrepancy_per_robot"] == ref.final_discrepancy_per_robot
     assert s["collisions"] == ref.collisions
     assert len({a for tick in ref.actions for a in tick}) >= 2, "the test policy should vary its actions"
     assert all(r.ticks == s["steps"] and r.lockstep_timeouts == 0 for r in report.robots)

@@ -61,7 +61,7 @@ def test_a_rule_policy_runs_in_every_runtime_process_without_torch(used, tmp_pat
                                port_base=_ports(used, n), work_dir=logs, keep_logs=True))
     assert report.ok, report.crashed
     s = report.summary
-    assert s["final_dt_per_robot"] < 1.0 < s["initial_dt_per_robot"]
+    assert s["final_discrepancy_per_robot"] < 1.0 < s["initial_discrepancy_per_robot"]
     assert all(r.ticks > 10 for r in report.robots)
     out = (logs / "robot1.out").read_text()
     assert "Traceback" not in out and "ImportError" not in out

@@ -39,7 +39,7 @@ def test_shipped_policy_completes_the_task_in_sil_close_to_its_in_process_result
     s = report.summary
     assert report.ok, report.crashed
     assert s["end_reason"] in ("settled", "step_limit")
-    assert math.isfinite(s["final_dt_per_robot"])
-    assert abs(s["final_dt_per_robot"] - ref.final_dt_per_robot) <= max(REL * ref.final_dt_per_robot, ABS_FLOOR)
-    assert s["final_dt_per_robot"] < s["initial_dt_per_robot"], "the policy improved on the random start"
+    assert math.isfinite(s["final_discrepancy_per_robot"])
+    assert abs(s["final_discrepancy_per_robot"] - ref.final_discrepancy_per_robot) <= max(REL * ref.final_discrepancy_per_robot, ABS_FLOOR)
+    assert s["final_discrepancy_per_robot"] < s["initial_discrepancy_per_robot"], "the policy improved on the random start"
     assert (tmp_path / f"{task}.png").stat().st_size > 10_000

@@ -168,8 +168,8 @@ def validate(models: list[str], jobs: int) -> None:
         parts = []
         for faults in VALIDATION_FAULTS:
             mine = [c for c in cells if c.faults == faults]
-            parts.append(f"{faults} {np.mean([c.final_dt_per_robot for c in mine]):.2f} "
-                         f"(worst {max(c.worst_final_dt_per_robot for c in mine):.1f}, "
+            parts.append(f"{faults} {np.mean([c.final_discrepancy_per_robot for c in mine]):.2f} "
+                         f"(worst {max(c.worst_final_discrepancy_per_robot for c in mine):.1f}, "
                          f"runaway {sum(c.runaway_robots for c in mine)})")
         print(f"{model}: validation mean final D_T/n: " + "; ".join(parts), flush=True)
 
@@ -208,25 +208,25 @@ def _write_readme_table() -> None:
                     and (c["paper"] is not None) == paper_only]
 
         mine, rule = pick("policy", "none"), pick("rule", "none")
-        mean = np.mean([c["final_dt_per_robot"] for c in mine])
+        mean = np.mean([c["final_discrepancy_per_robot"] for c in mine])
         # sd over seeds of the mean over sizes: rebuilt from the per-test results
         per_seed: dict[int, list[float]] = {}
         for t in data["tests"]:
             if t["policy"] == "policy" and t["faults"] == "none" and not t["guarded"] and t["n"] in {c["n"] for c in mine}:
-                per_seed.setdefault(t["run_seed"], []).append(t["final_dt_per_robot"])
+                per_seed.setdefault(t["run_seed"], []).append(t["final_discrepancy_per_robot"])
         sd = float(np.std([np.mean(v) for v in per_seed.values()]))
-        rule_mean = np.mean([c["final_dt_per_robot"] for c in rule])
-        paper_mean = np.mean([c["paper"]["final_dt_per_robot"] for c in mine])
-        beat_paper = sum(c["final_dt_per_robot"] <= c["paper"]["final_dt_per_robot"] for c in mine)
-        beat_rule = sum(m["final_dt_per_robot"] <= r["final_dt_per_robot"] for m, r in zip(mine, rule))
+        rule_mean = np.mean([c["final_discrepancy_per_robot"] for c in rule])
+        paper_mean = np.mean([c["paper"]["final_discrepancy_per_robot"] for c in mine])
+        beat_paper = sum(c["final_discrepancy_per_robot"] <= c["paper"]["final_discrepancy_per_robot"] for c in mine)
+        beat_rule = sum(m["final_discrepancy_per_robot"] <= r["final_discrepancy_per_robot"] for m, r in zip(mine, rule))
         coll = (sum(c["collisions_per_seed"] for c in mine), sum(c["collisions_per_seed"] for c in rule),
                 sum(c["paper"]["collisions"] for c in mine))
-        ratio = [np.mean([c["final_dt_per_robot"] for c in pick("policy", f)]) / max(mean, 1e-9) for f in ("mild", "harsh")]
+        ratio = [np.mean([c["final_discrepancy_per_robot"] for c in pick("policy", f)]) / max(mean, 1e-9) for f in ("mild", "harsh")]
         settled = [np.mean([c["settled_fraction"] for c in pick("policy", f)]) * 100 for f in EVAL_FAULTS]
         run_alone = sum(c["runaway_robots"] for c in cells if c["policy"] == "policy" and not c["guard"])
         run_guard = sum(c["runaway_robots"] for c in cells if c["policy"] == "policy" and c["guard"])
         large = [c for c in pick("policy", "none", paper_only=False)]
-        large_txt = " / ".join(f"{c['final_dt_per_robot']:.3g} ({c['initial_dt_per_robot']:.3g})" for c in large)
+        large_txt = " / ".join(f"{c['final_discrepancy_per_robot']:.3g} ({c['initial_discrepancy_per_robot']:.3g})" for c in large)
         lines.append(
             f"| {task} | {mean:.2f} ({sd:.2f}) | {rule_mean:.2f} | {paper_mean:.2f} | {beat_paper} / {beat_rule} of {len(mine)} | "
             f"{coll[0]:.1f} / {coll[1]:.1f} / {coll[2]} | {ratio[0]:.2f}x / {ratio[1]:.2f}x | "

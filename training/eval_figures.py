@@ -41,7 +41,7 @@ def top_view_figure(result, config, path: Path, snapshots: int | None = None) ->
         ax.set_title(f"tick {t}", fontsize=9)
         ax.tick_params(labelsize=7)
     fig.suptitle(
-        f"{config.task}, n={result.n}, test {result.test + 1}: D_T/n {result.initial_dt_per_robot:.1f} -> {result.final_dt_per_robot:.2f}",
+        f"{config.task}, n={result.n}, test {result.test + 1}: D_T/n {result.initial_discrepancy_per_robot:.1f} -> {result.final_discrepancy_per_robot:.2f}",
         fontsize=10,
     )
     fig.tight_layout()

@@ -130,8 +130,8 @@ class TestResult:
     n: int
     test: int
     seed: int
-    initial_dt_per_robot: float
-    final_dt_per_robot: float
+    initial_discrepancy_per_robot: float
+    final_discrepancy_per_robot: float
     collisions: int
     steps_to_end: int
     settled: bool
@@ -147,28 +147,28 @@ class TestResult:
     @property
     def worse(self) -> bool:
         """The swarm ended farther from the goal than it started."""
-        return self.final_dt_per_robot > self.initial_dt_per_robot
+        return self.final_discrepancy_per_robot > self.initial_discrepancy_per_robot
 
 
 @dataclass
 class EvalRow:
     n: int
     tests: int
-    initial_dt_per_robot: float
-    final_dt_per_robot: float
+    initial_discrepancy_per_robot: float
+    final_discrepancy_per_robot: float
     collisions: int
     steps_to_end: float
     settled_tests: int
     paper: dict[str, float] | None
-    median_final_dt_per_robot: float = float("nan")
-    worst_final_dt_per_robot: float = float("nan")
+    median_final_discrepancy_per_robot: float = float("nan")
+    worst_final_discrepancy_per_robot: float = float("nan")
     worse_tests: int = 0
     runaway_robots: int = 0
 
 
 def paper_rows(task: str) -> dict[int, dict[str, float]]:
     return {
-        r[0]: {"tests": r[1], "initial_dt_per_robot": r[2], "final_dt_per_robot": r[3], "collisions": r[4], "steps_to_end": r[5]}
+        r[0]: {"tests": r[1], "initial_discrepancy_per_robot": r[2], "final_discrepancy_per_robot": r[3], "collisions": r[4], "steps_to_end": r[5]}
         for r in PAPER_RESULTS.get(task, [])
     }
 
@@ -208,18 +208,18 @@ def run_test(policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: i
 
 
 def _row(n: int, mine: Sequence[TestResult], paper: dict[str, float] | None) -> EvalRow:
-    finals = [r.final_dt_per_robot for r in mine]
+    finals = [r.final_discrepancy_per_robot for r in mine]
     return EvalRow(
         n=n,
         tests=len(mine),
-        initial_dt_per_robot=float(np.mean([r.initial_dt_per_robot for r in mine])),
-        final_dt_per_robot=float(np.mean(finals)),
+        initial_discrepancy_per_robot=float(np.mean([r.initial_discrepancy_per_robot for r in mine])),
+        final_discrepancy_per_robot=float(np.mean(finals)),
         collisions=int(sum(r.collisions for r in mine)),
         steps_to_end=float(np.mean([r.steps_to_end for r in mine])),
         settled_tests=int(sum(r.settled for r in mine)),
         paper=paper,
-        median_final_dt_per_robot=float(np.median(finals)),
-        worst_final_dt_per_robot=float(np.max(finals)),
+        median_final_discrepancy_per_robot=float(np.median(finals)),
+        worst_final_discrepancy_per_robot=float(np.max(finals)),
         worse_tests=int(sum(r.worse for r in mine)),
         runaway_robots=int(sum(r.runaway_robots for r in mine)),
     )
@@ -243,7 +243,7 @@ def evaluate(policy: QPolicy | ActionPolicy, config: EvalConfig, *, figures_dir:
         mine = [run_test(policy, config, n, k, record=figures_dir is not None) for k in range(config.tests_for(n))]
         results.extend(mine)
         rows.append(_row(n, mine, paper.get(n)))
-        log.info("n=%d: final D_T/n %.2f", n, rows[-1].final_dt_per_robot)
+        log.info("n=%d: final D_T/n %.2f", n, rows[-1].final_discrepancy_per_robot)
         if figures_dir is not None:
             from training.eval_figures import top_view_figure
 
@@ -258,12 +258,12 @@ def format_table(task: str, rows: Sequence[EvalRow]) -> str:
     for r in rows:
         p = r.paper
         if p:
-            beat = "yes" if r.final_dt_per_robot <= p["final_dt_per_robot"] else "no"
-            ptxt = f"{p['final_dt_per_robot']:>11.2f} {int(p['collisions']):>4d} {int(p['steps_to_end']):>5d}"
+            beat = "yes" if r.final_discrepancy_per_robot <= p["final_discrepancy_per_robot"] else "no"
+            ptxt = f"{p['final_discrepancy_per_robot']:>11.2f} {int(p['collisions']):>4d} {int(p['steps_to_end']):>5d}"
         else:
             beat, ptxt = "-", f"{'-':>11} {'-':>4} {'-':>5}"
         lines.append(
-            f"{r.n:>3d} {r.tests:>5d} | {r.initial_dt_per_robot:>8.2f} {r.final_dt_per_robot:>9.2f} {r.collisions:>4d} "
+            f"{r.n:>3d} {r.tests:>5d} | {r.initial_discrepancy_per_robot:>8.2f} {r.final_discrepancy_per_robot:>9.2f} {r.collisions:>4d} "
             f"{r.steps_to_end:>6.1f} {r.settled_tests:>3d}/{r.tests:<3d} | {ptxt} | {beat:>14}"
         )
     return "\n".join(lines)
@@ -361,10 +361,10 @@ class Cell:
     n: int
     seeds: int
     tests: int
-    initial_dt_per_robot: float
-    final_dt_per_robot: float  # mean over all tests
-    median_final_dt_per_robot: float
-    worst_final_dt_per_robot: float
+    initial_discrepancy_per_robot: float
+    final_discrepancy_per_robot: float  # mean over all tests
+    median_final_discrepancy_per_robot: float
+    worst_final_discrepancy_per_robot: float
     sd_over_seeds: float  # sd of the per-seed means (ddof 0; 0 with one seed)
     settled_fraction: float
     collisions: int
@@ -461,19 +461,19 @@ def summarise_cells(task: str, results: Sequence[TestResult]) -> list[Cell]:
         groups.setdefault((r.policy, r.faults, r.guarded, r.n), []).append(r)
     cells = []
     for (label, faults, guard, n), mine in groups.items():
-        finals = np.array([r.final_dt_per_robot for r in mine])
+        finals = np.array([r.final_discrepancy_per_robot for r in mine])
         per_seed: dict[int, list[float]] = {}
         for r in mine:
-            per_seed.setdefault(r.run_seed, []).append(r.final_dt_per_robot)
+            per_seed.setdefault(r.run_seed, []).append(r.final_discrepancy_per_robot)
         seed_means = [float(np.mean(v)) for v in per_seed.values()]
         collisions = int(sum(r.collisions for r in mine))
         cells.append(
             Cell(
                 policy=label, faults=faults, guard=guard, n=n, seeds=len(per_seed), tests=len(mine),
-                initial_dt_per_robot=float(np.mean([r.initial_dt_per_robot for r in mine])),
-                final_dt_per_robot=float(finals.mean()),
-                median_final_dt_per_robot=float(np.median(finals)),
-                worst_final_dt_per_robot=float(finals.max()),
+                initial_discrepancy_per_robot=float(np.mean([r.initial_discrepancy_per_robot for r in mine])),
+                final_discrepancy_per_robot=float(finals.mean()),
+                median_final_discrepancy_per_robot=float(np.median(finals)),
+                worst_final_discrepancy_per_robot=float(finals.max()),
                 sd_over_seeds=float(np.std(seed_means)),
                 settled_fraction=float(np.mean([r.settled for r in mine])),
                 collisions=collisions,
@@ -507,18 +507,18 @@ def format_grid_table(task: str, cells: Sequence[Cell], *, policy: str = "policy
     for c in mine:
         p = c.paper
         row = (
-            f"{c.faults:<6} {'on' if c.guard else 'off':<5} {c.n:>3d} {c.tests:>5d} | {_fmt(c.initial_dt_per_robot):>7} "
-            f"{_fmt(c.final_dt_per_robot):>8} {_fmt(c.sd_over_seeds):>7} {_fmt(c.median_final_dt_per_robot):>7} "
-            f"{_fmt(c.worst_final_dt_per_robot):>8} {c.settled_fraction * 100:>6.0f}% {c.collisions:>5d} {c.worse_tests:>5d} "
+            f"{c.faults:<6} {'on' if c.guard else 'off':<5} {c.n:>3d} {c.tests:>5d} | {_fmt(c.initial_discrepancy_per_robot):>7} "
+            f"{_fmt(c.final_discrepancy_per_robot):>8} {_fmt(c.sd_over_seeds):>7} {_fmt(c.median_final_discrepancy_per_robot):>7} "
+            f"{_fmt(c.worst_final_discrepancy_per_robot):>8} {c.settled_fraction * 100:>6.0f}% {c.collisions:>5d} {c.worse_tests:>5d} "
             f"{c.runaway_robots:>4d} |"
         )
         b = index.get((baseline, c.faults, c.guard, c.n)) if baseline else None
         if baseline:
-            row += f" {_fmt(b.final_dt_per_robot):>7} {b.collisions:>5d} {b.runaway_robots:>4d} |" if b else f" {'-':>7} {'-':>5} {'-':>4} |"
-        row += f" {p['final_dt_per_robot']:>6.2f} {int(p['collisions']):>4d} |" if p else f" {'-':>6} {'-':>4} |"
-        row += f" {('yes' if p and c.final_dt_per_robot <= p['final_dt_per_robot'] else 'no' if p else '-'):>7}"
+            row += f" {_fmt(b.final_discrepancy_per_robot):>7} {b.collisions:>5d} {b.runaway_robots:>4d} |" if b else f" {'-':>7} {'-':>5} {'-':>4} |"
+        row += f" {p['final_discrepancy_per_robot']:>6.2f} {int(p['collisions']):>4d} |" if p else f" {'-':>6} {'-':>4} |"
+        row += f" {('yes' if p and c.final_discrepancy_per_robot <= p['final_discrepancy_per_robot'] else 'no' if p else '-'):>7}"
         if baseline:
-            row += f" {('yes' if b and c.final_dt_per_robot <= b.final_dt_per_robot else 'no' if b else '-'):>6}"
+            row += f" {('yes' if b and c.final_discrepancy_per_robot <= b.final_discrepancy_per_robot else 'no' if b else '-'):>6}"
         lines.append(row)
     return "\n".join(lines)
 
@@ -542,7 +542,7 @@ def write_grid_json(
 
 #: what the table's words mean (written into every JSON)
 DEFINITIONS = {
-    "final_dt_per_robot": "D_T/n when the test ended (the swarm settled or the step limit)",
+    "final_discrepancy_per_robot": "D_T/n when the test ended (the swarm settled or the step limit)",
     "settled": f"no robot centre moved more than {SETTLE_DISTANCE_M} m over {SETTLE_TICKS} ticks",
     "collisions": "contact onsets: a pair of robots touching at a tick that did not touch at the tick before",
     "worse": "a test that ended with a larger D_T/n than it started with",
@@ -571,12 +571,12 @@ def grid_figure(task: str, cells: Sequence[Cell], path: Path) -> Path:
         for k, label in enumerate(labels):
             mine = [c for c in cells if c.policy == label and c.faults == faults and c.guard == guard]
             x = np.arange(len(mine)) + (k - (len(labels) - 1) / 2) * 0.18
-            ax.errorbar(x, [c.final_dt_per_robot for c in mine], yerr=[c.sd_over_seeds for c in mine], fmt="o", capsize=3, label=label)
+            ax.errorbar(x, [c.final_discrepancy_per_robot for c in mine], yerr=[c.sd_over_seeds for c in mine], fmt="o", capsize=3, label=label)
         sizes = [c.n for c in cells if c.policy == labels[0] and c.faults == faults and c.guard == guard]
         paper = paper_rows(task)
         px = [i for i, n in enumerate(sizes) if n in paper]
         if px:
-            ax.plot(px, [paper[sizes[i]]["final_dt_per_robot"] for i in px], "k_", markersize=14, label="thesis")
+            ax.plot(px, [paper[sizes[i]]["final_discrepancy_per_robot"] for i in px], "k_", markersize=14, label="thesis")
         ax.set_xticks(range(len(sizes)), [str(n) for n in sizes])
         ax.set_yscale("symlog", linthresh=1.0)
         ax.set_ylim(bottom=0.0)  # D_T/n is never negative; sd bars below the mean are cut there

@@ -34,9 +34,9 @@ def training_figure(metrics: Sequence, path: str | Path, title: str = "") -> Pat
     episodes = np.arange(1, len(metrics) + 1)
     panels = [
         ("mean_joint_reward", "average joint reward per episode"),
-        ("mean_dt_per_robot", "average D_T / n per episode"),
-        ("min_dt_per_robot", "minimum D_T / n per episode"),
-        ("max_dt_per_robot", "maximum D_T / n per episode"),
+        ("mean_discrepancy_per_robot", "average D_T / n per episode"),
+        ("min_discrepancy_per_robot", "minimum D_T / n per episode"),
+        ("max_discrepancy_per_robot", "maximum D_T / n per episode"),
     ]
     stages = np.array([m.stage for m in metrics])
     boundaries = episodes[1:][np.diff(stages) != 0] - 0.5 if len(stages) > 1 else []

@@ -88,9 +88,9 @@ class EpisodeMetrics:
     episode: int
     robots: int
     mean_joint_reward: float  # mean over steps of the swarm's summed reward
-    mean_dt_per_robot: float
-    min_dt_per_robot: float
-    max_dt_per_robot: float
+    mean_discrepancy_per_robot: float
+    min_discrepancy_per_robot: float
+    max_discrepancy_per_robot: float
     steps: int
     collisions: int
     end_reason: str
@@ -197,7 +197,8 @@ class Trainer:
                     self.next_episode = episode + 1
                     if bar is not None:
                         bar.update(1)
-                        bar.set_postfix(reward=f"{row.mean_joint_reward:.2f}", dt_n=f"{row.mean_dt_per_robot:.1f}", end=row.end_reason)
+                        bar.set_postfix({"reward": f"{row.mean_joint_reward:.2f}", "D_T/n": f"{row.mean_discrepancy_per_robot:.1f}",
+                                         "end": row.end_reason})
                     last = episode + 1 == stage.episodes
                     if last:
                         self.next_stage, self.next_episode = stage_idx + 1, 0
@@ -303,9 +304,9 @@ class Trainer:
             episode=episode + 1,
             robots=stage.robots,
             mean_joint_reward=rewards_sum / max(steps, 1),
-            mean_dt_per_robot=float(np.mean(dts)),
-            min_dt_per_robot=float(np.min(dts)),
-            max_dt_per_robot=float(np.max(dts)),
+            mean_discrepancy_per_robot=float(np.mean(dts)),
+            min_discrepancy_per_robot=float(np.min(dts)),
+            max_discrepancy_per_robot=float(np.max(dts)),
             steps=steps,
             collisions=collisions,
             end_reason=end_reason,
@@ -440,8 +441,8 @@ def summarise(metrics: list[EpisodeMetrics]) -> dict[str, Any]:
         "wall_s": metrics[-1].wall_s,
         "final_stage": metrics[-1].stage,
         "last10_mean_joint_reward": float(np.mean([m.mean_joint_reward for m in last])),
-        "last10_mean_dt_per_robot": float(np.mean([m.mean_dt_per_robot for m in last])),
-        "last10_min_dt_per_robot": float(np.mean([m.min_dt_per_robot for m in last])),
+        "last10_mean_discrepancy_per_robot": float(np.mean([m.mean_discrepancy_per_robot for m in last])),
+        "last10_min_discrepancy_per_robot": float(np.mean([m.min_discrepancy_per_robot for m in last])),
         "collision_episodes": int(sum(m.collisions > 0 for m in metrics)),
     }
 

@@ -139,7 +139,7 @@ def sim_main(argv: list[str] | None = None) -> int:
         emit({"event": "end", "end_reason": summary["end_reason"], "steps": summary["steps"]})
         print(
             f"swarm-sim: {summary['end_reason']} after {summary['steps']} ticks; D_T/n "
-            f"{summary['initial_dt_per_robot']:.3f} -> {summary['final_dt_per_robot']:.3f}, "
+            f"{summary['initial_discrepancy_per_robot']:.3f} -> {summary['final_discrepancy_per_robot']:.3f}, "
             f"collisions {summary['collisions']}, {summary['ticks_per_s']:.1f} ticks/s; summary {args.json}",
             flush=True,
         )

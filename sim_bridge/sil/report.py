@@ -77,7 +77,7 @@ class SilReport:
 
     def to_dict(self, *, per_tick: bool = True) -> dict[str, Any]:
         s = self.summary
-        keep = {k: v for k, v in s.items() if per_tick or k not in ("trajectory", "actions", "dt_total", "answered")}
+        keep = {k: v for k, v in s.items() if per_tick or k not in ("trajectory", "actions", "total_discrepancy", "answered")}
         return {
             "kind": "swarm-sil report",
             "ok": self.ok,
@@ -92,8 +92,8 @@ class SilReport:
             "steps_to_end": s.get("steps_to_end"),
             "settled": s.get("settled"),
             "end_reason": s.get("end_reason"),
-            "initial_dt_per_robot": s.get("initial_dt_per_robot"),
-            "final_dt_per_robot": s.get("final_dt_per_robot"),
+            "initial_discrepancy_per_robot": s.get("initial_discrepancy_per_robot"),
+            "final_discrepancy_per_robot": s.get("final_discrepancy_per_robot"),
             "collisions": s.get("collisions"),
             "deadline_misses": sum(r.deadline_misses for r in self.robots),
             "wall_s": self.wall_s,
@@ -172,7 +172,7 @@ def read_bridge_summary(path: Path) -> dict[str, Any] | None:
     if not path.exists():
         return None
     summary = json.loads(path.read_text(encoding="utf-8"), parse_constant=float)
-    for key in ("initial_dt_per_robot", "final_dt_per_robot"):
+    for key in ("initial_discrepancy_per_robot", "final_discrepancy_per_robot"):
         if isinstance(summary.get(key), str):
             summary[key] = float(summary[key])
     return summary
@@ -235,7 +235,7 @@ def format_report(report: SilReport) -> str:
     lines = [
         f"swarm-sil: {s.get('task')}, {s.get('n_robots')} robots, {s.get('link')}, {mode}, faults {s.get('faults')}, "
         f"seed {s.get('seed')}",
-        f"  D_T/n {_fmt(s.get('initial_dt_per_robot'))} -> {_fmt(s.get('final_dt_per_robot'))}   "
+        f"  D_T/n {_fmt(s.get('initial_discrepancy_per_robot'))} -> {_fmt(s.get('final_discrepancy_per_robot'))}   "
         f"collisions {s.get('collisions')}   steps {s.get('steps_to_end')} ({end}, {s.get('steps')} ticks run)   "
         f"wall {report.wall_s:.1f} s   bridge overruns {s.get('overruns', 0)}",
     ]
@@ -276,7 +276,7 @@ def trajectory_figure(summary: dict[str, Any], path: str | Path, *, title: str |
     traj = np.asarray(summary["trajectory"], dtype=np.float64)  # [T+1, n, 3]
     n = traj.shape[1]
     radius = CONTRACT_V1.body_diameter_m / 2.0
-    fig, (ax, ax_dt) = plt.subplots(1, 2, figsize=(10.5, 4.8), gridspec_kw={"width_ratios": [1.25, 1.0]})
+    fig, (ax, ax_discrepancy) = plt.subplots(1, 2, figsize=(10.5, 4.8), gridspec_kw={"width_ratios": [1.25, 1.0]})
     colours = plt.get_cmap("tab10" if n <= 10 else "viridis")
     for i in range(n):
         c = colours(i % 10) if n <= 10 else colours(i / max(1, n - 1))
@@ -296,17 +296,17 @@ def trajectory_figure(summary: dict[str, Any], path: str | Path, *, title: str |
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("top view: start (dashed) -> end", fontsize=9)
-    dt = np.asarray([summary["initial_dt_per_robot"] * n, *summary["dt_total"]], dtype=np.float64) / n
-    ax_dt.plot(np.arange(len(dt)), dt, color="black", lw=1.2)
-    ax_dt.set_xlabel("tick")
-    ax_dt.set_ylabel("D_T / n")
-    ax_dt.set_title("discrepancy per robot", fontsize=9)
-    ax_dt.grid(alpha=0.3)
+    per_robot = np.asarray([summary["initial_discrepancy_per_robot"] * n, *summary["total_discrepancy"]], dtype=np.float64) / n
+    ax_discrepancy.plot(np.arange(len(per_robot)), per_robot, color="black", lw=1.2)
+    ax_discrepancy.set_xlabel("tick")
+    ax_discrepancy.set_ylabel("D_T / n")
+    ax_discrepancy.set_title("discrepancy per robot", fontsize=9)
+    ax_discrepancy.grid(alpha=0.3)
     mode = "lockstep" if summary.get("mode") == "lockstep" else "real time"
     fig.suptitle(
         title
         or f"swarm-sil {summary.get('task')}, n={n}, {summary.get('link')}, {mode}, faults {summary.get('faults')}: "
-        f"D_T/n {summary['initial_dt_per_robot']:.1f} -> {summary['final_dt_per_robot']:.2f}, "
+        f"D_T/n {summary['initial_discrepancy_per_robot']:.1f} -> {summary['final_discrepancy_per_robot']:.2f}, "
         f"collisions {summary.get('collisions')}",
         fontsize=10,
     )

@@ -71,10 +71,10 @@ class EpisodeRecord:
         return {
             "settled": m.settled,
             "steps_to_end": m.steps_to_end if m.settled else steps,
-            "initial_dt_per_robot": self.initial_discrepancy_per_robot,
-            "final_dt_per_robot": self.final_discrepancy_per_robot,
+            "initial_discrepancy_per_robot": self.initial_discrepancy_per_robot,
+            "final_discrepancy_per_robot": self.final_discrepancy_per_robot,
             "collisions": m.collisions,
-            "dt_total": self.total_discrepancy,
+            "total_discrepancy": self.total_discrepancy,
             "answered": self.answered,
             "actions": self.actions,
             "trajectory": self.trajectory,

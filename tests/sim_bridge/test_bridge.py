@@ -165,7 +165,7 @@ def test_lockstep_run_equals_the_in_process_run_tick_for_tick(link, tmp_path: Pa
     assert summary["steps"] == cfg.max_steps
     assert summary["actions"] == ref.actions
     np.testing.assert_array_equal(np.asarray(summary["trajectory"]), np.asarray(ref.trajectory))
-    assert summary["final_dt_per_robot"] == ref.final_dt_per_robot
+    assert summary["final_discrepancy_per_robot"] == ref.final_discrepancy_per_robot
     assert len({a for tick in ref.actions for a in tick}) >= 2  # the policy really varies
     write_summary(tmp_path / "s.json", summary)
     assert (tmp_path / "s.json").stat().st_size > 0
@@ -294,4 +294,4 @@ def test_with_signing_unsigned_and_forged_commands_move_no_robot(signed):
     else:  # the control: without signing the same rogue drives the robot
         assert moved > 0.01
     assert np.array_equal(traj[-1, 1], traj[0, 1])
-    assert math.isfinite(summary["final_dt_per_robot"])
+    assert math.isfinite(summary["final_discrepancy_per_robot"])

@@ -12,7 +12,7 @@ from torch import nn
 from runtime.errors import ConfigError, ContractError, UnknownNameError
 from training.algorithm import DoubleDQN, DQNConfig
 from training.exploration import linear_temperature
-from training.modules import LSTMQNetwork, QNetworkConfig
+from training.modules import QNetworkConfig
 from training.replay import Batch, PrioritizedReplay, linear_beta
 
 K, F, A = 4, 33, 5

@@ -40,7 +40,7 @@ def test_the_rule_baseline_disperses_and_settles_without_collisions_or_runaways(
     rule = load_rule("rule:dispersion")
     results = [run_test(rule, EvalConfig(task="dispersion", seed=11), 5, k) for k in range(2)]
     for r in results:
-        assert r.settled and r.final_dt_per_robot < 1.0 < r.initial_dt_per_robot
+        assert r.settled and r.final_discrepancy_per_robot < 1.0 < r.initial_discrepancy_per_robot
         assert r.collisions == 0 and r.runaway_robots == 0
 
 
@@ -53,7 +53,7 @@ def test_the_guard_in_evaluation_overrides_the_policy_and_counts_it():
     free = run_test(Backward(), EvalConfig(task="dispersion", seed=2, max_steps=40), 4, 0)
     guarded = run_test(Backward(), EvalConfig(task="dispersion", seed=2, max_steps=40, guard=GuardConfig(obstacle_distance_m=0.5)), 4, 0)
     assert free.guard_stops == 0 and guarded.guard_stops > 0
-    assert guarded.final_dt_per_robot != free.final_dt_per_robot
+    assert guarded.final_discrepancy_per_robot != free.final_discrepancy_per_robot
 
 
 def test_grid_results_do_not_depend_on_the_number_of_jobs():
@@ -62,14 +62,14 @@ def test_grid_results_do_not_depend_on_the_number_of_jobs():
     one = evaluate_grid(specs, grid, jobs=1)
     two = evaluate_grid(specs, grid, jobs=2)
     assert len(one) == 2 * 2 * 2 * 2 * 2
-    assert [(r.policy, r.faults, r.guarded, r.run_seed, r.n, r.test, r.final_dt_per_robot) for r in one] == \
-           [(r.policy, r.faults, r.guarded, r.run_seed, r.n, r.test, r.final_dt_per_robot) for r in two]
+    assert [(r.policy, r.faults, r.guarded, r.run_seed, r.n, r.test, r.final_discrepancy_per_robot) for r in one] == \
+           [(r.policy, r.faults, r.guarded, r.run_seed, r.n, r.test, r.final_discrepancy_per_robot) for r in two]
     cells = summarise_cells("chain", one)
     assert len(cells) == 2 * 2 * 2 * 2
     c = cells[0]
-    assert c.seeds == 2 and c.tests == 2 and c.paper["final_dt_per_robot"] == 0.35
-    finals = [r.final_dt_per_robot for r in one if (r.policy, r.faults, r.guarded, r.n) == ("policy", "none", False, 3)]
-    assert c.final_dt_per_robot == pytest.approx(np.mean(finals))
+    assert c.seeds == 2 and c.tests == 2 and c.paper["final_discrepancy_per_robot"] == 0.35
+    finals = [r.final_discrepancy_per_robot for r in one if (r.policy, r.faults, r.guarded, r.n) == ("policy", "none", False, 3)]
+    assert c.final_discrepancy_per_robot == pytest.approx(np.mean(finals))
     assert c.sd_over_seeds == pytest.approx(np.std(finals))  # one test per seed: sd over seeds = sd over tests
 
 

@@ -226,7 +226,7 @@ def test_reward_task_params_change_the_reward_not_the_episode(tmp_path):
     wide = Trainer(dataclasses.replace(base, reward_task_params={"sensing_range_m": 100.0}), tmp_path / "wide")
     wide.run()
     rows_plain, rows_wide = _rows_without_wall(tmp_path / "plain" / "metrics.csv"), _rows_without_wall(tmp_path / "wide" / "metrics.csv")
-    for key in ("mean_dt_per_robot", "min_dt_per_robot", "max_dt_per_robot", "steps", "end_reason"):
+    for key in ("mean_discrepancy_per_robot", "min_discrepancy_per_robot", "max_discrepancy_per_robot", "steps", "end_reason"):
         assert rows_plain[0][key] == rows_wide[0][key]
     n = len(plain.replay)
     assert n == len(wide.replay) == 90
