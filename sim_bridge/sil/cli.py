@@ -36,17 +36,27 @@ def _robot_at_tick(text: str) -> tuple[int, int]:
     return int(robot), int(tick)
 
 
-def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, help="dispersion, square_lattice, aggregation or chain")
-    p.add_argument("--robots", type=int, required=True, metavar="N", help="swarm size")
+def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
+    """The episode and link options swarm-sim and swarm-sil share (swarm-sil has defaults for a demo)."""
+    if required:
+        p.add_argument("--task", required=True, help="dispersion, square_lattice, aggregation or chain")
+        p.add_argument("--robots", type=int, required=True, metavar="N", help="swarm size")
+    else:
+        p.add_argument("--task", default="dispersion", help="dispersion (default), square_lattice, aggregation or chain")
+        p.add_argument("--robots", type=int, default=7, metavar="N", help="swarm size (default 7)")
     p.add_argument("--link", default="mavlink", metavar="LINK",
                    help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
                         "template with {id}, e.g. can:socketcan:vcan{id}")
     p.add_argument("--port-base", type=int, default=None, metavar="P",
-                   help="robot k's firmware link uses port P + k (default: mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
+                   help="robot k's firmware link uses port P + k (default: mavlink %d, can %d)"
+                        % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
     p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
     p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    _episode_options(p, required=True)
     p.add_argument("--no-settle-stop", action="store_true",
                    help="run all K steps instead of ending when the swarm settles (the evaluation rule)")
     p.add_argument("--cut-link", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
@@ -160,18 +170,9 @@ def _sil_parser() -> argparse.ArgumentParser:
         "swarm-sil",
         "Software in the loop: the bridge and one swarm-runtime process per robot on this "
         "machine, real sockets; prints the episode's figures and writes the trajectory figure.",
-        quiet_help="errors only (the report is still printed)",
+        quiet_help="warnings and errors only (the default here; -v shows progress)",
     )
-    p.add_argument("--task", default="dispersion", help="dispersion (default), square_lattice, aggregation or chain")
-    p.add_argument("--robots", type=int, default=7, metavar="N", help="swarm size (default 7)")
-    p.add_argument("--link", default="mavlink", metavar="LINK",
-                   help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
-                        "template with {id}, e.g. can:socketcan:vcan{id}")
-    p.add_argument("--port-base", type=int, default=None, metavar="P",
-                   help="robot k's firmware link uses port P + k (default: mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
-    p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
-    p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
-    p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
+    _episode_options(p, required=False)
     p.add_argument("--model", default=None, metavar="FILE.onnx|rule:TASK",
                    help="ONNX policy or a rule policy such as rule:dispersion (default: the shipped one for --task)")
     p.add_argument("--guard", default="on", choices=GUARD_CHOICES,
