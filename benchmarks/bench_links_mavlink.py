@@ -24,7 +24,6 @@ import hashlib
 import math
 import platform
 import random
-import struct
 import sys
 import time
 from pathlib import Path
@@ -35,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from runtime.links.base import MalformedFrame, RejectedFrame  # noqa: E402
 from runtime.links.dialect import swarm as dialect  # noqa: E402
 from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap  # noqa: E402
-from runtime.links.mavlink_signing import SigningConfig, signing_timestamp  # noqa: E402
+from runtime.links.mavlink_signing import SigningConfig  # noqa: E402
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand  # noqa: E402
-from tests.support.wire import split_mavlink_frames  # noqa: E402
+from tests.support.wire import build_mavlink_frame, split_mavlink_frames  # noqa: E402
 
 ROBOT = 3
 KEY = hashlib.sha256(b"swarm-deploy benchmark key").digest()
@@ -92,18 +91,8 @@ def bench_mavlink_codec(repeats: int) -> list[dict[str, Any]]:
 def _well_framed(rng: random.Random, key: bytes | None) -> bytes:
     msgid = rng.choice((0, 30, 32, 84, 132, 44100, 44101, rng.choice(_MSG_IDS)))
     payload = rng.randbytes(rng.randint(1, 255))
-    flags = 0x01 if key is not None else 0
-    header = struct.pack(
-        "<BBBBBBBHB", 0xFD, len(payload), flags, 0, rng.randrange(256), rng.choice((ROBOT, 4, 255)),
-        rng.choice((1, 191, 192, 240)), msgid & 0xFFFF, msgid >> 16,
-    )
-    crc = dialect.x25crc(header[1:] + payload)
-    crc.accumulate(bytes((dialect.mavlink_map[msgid].crc_extra,)))
-    frame = header + payload + struct.pack("<H", crc.crc)
-    if key is not None:
-        frame += bytes((0,)) + signing_timestamp(time.time()).to_bytes(6, "little")
-        frame += hashlib.sha256(key + frame).digest()[:6]
-    return frame
+    seq = rng.randrange(256)
+    return build_mavlink_frame(msgid, payload, rng.choice((ROBOT, 4, 255)), rng.choice((1, 191, 192, 240)), key, seq)
 
 
 _MSG_IDS = sorted(dialect.mavlink_map)

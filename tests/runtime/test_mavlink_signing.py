@@ -13,7 +13,6 @@ import math
 import random
 import signal
 import socket
-import struct
 import time
 from collections.abc import Iterator
 
@@ -29,6 +28,7 @@ from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap
 from runtime.links.mavlink_signing import SigningConfig, load_signing_key, signing_timestamp
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.runtime.link_pairs_mavlink import TEST_KEY, make_udp_pair
+from tests.support.wire import build_mavlink_frame
 
 ROBOT = 3
 WRONG_KEY = hashlib.sha256(b"not the swarm key").digest()
@@ -237,19 +237,6 @@ def test_bit_flipped_and_truncated_frames_only_ever_decode_into_link_errors(no_h
     _check(_receivers(), bytes(data[: max(1, cut)]) if cut < len(data) else bytes(data))
 
 
-def _frame_with_valid_crc(msgid: int, payload: bytes, sysid: int, compid: int, key: bytes | None) -> bytes:
-    """A correctly framed (and signed, with a key) MAVLink 2 frame around an arbitrary payload."""
-    flags = 0x01 if key is not None else 0x00
-    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), flags, 0, 0, sysid, compid, msgid & 0xFFFF, msgid >> 16)
-    crc = dialect.x25crc(header[1:] + payload)
-    crc.accumulate(bytes((dialect.mavlink_map[msgid].crc_extra,)))
-    frame = header + payload + struct.pack("<H", crc.crc)
-    if key is not None:
-        frame += bytes((0,)) + signing_timestamp(time.time()).to_bytes(6, "little")
-        frame += hashlib.sha256(key + frame).digest()[:6]
-    return frame
-
-
 _MSG_IDS = sorted(dialect.mavlink_map)
 _OURS = [0, 30, 32, 84, 132, 44100, 44101]
 
@@ -266,11 +253,11 @@ _OURS = [0, 30, 32, 84, 132, 44100, 44101]
 def test_well_framed_frames_with_random_payloads_only_ever_decode_into_records_or_link_errors(
     no_hang, msgid, payload, sysid, compid, signed
 ) -> None:
-    frame = _frame_with_valid_crc(msgid, payload, sysid, compid, TEST_KEY if signed else None)
+    frame = build_mavlink_frame(msgid, payload, sysid, compid, TEST_KEY if signed else None)
     receivers = _receivers()
     _check(receivers, frame)
     # a sensor frame's parts in random order with random contents: still only records or errors
     rng = random.Random(len(payload) * 1000 + msgid)
     key = TEST_KEY if signed else None
-    parts = [_frame_with_valid_crc(rng.choice(_OURS), payload, ROBOT, 1, key) for _ in range(4)]
+    parts = [build_mavlink_frame(rng.choice(_OURS), payload, ROBOT, 1, key) for _ in range(4)]
     _check(receivers, b"".join(parts))

@@ -1,8 +1,15 @@
-"""Looking at bytes on the wire: MAVLink 2 datagrams split into their frames."""
+"""Bytes on the wire: MAVLink 2 datagrams split into their frames, and hand-built frames for fuzzing."""
 
 from __future__ import annotations
 
-__all__ = ["split_mavlink_frames"]
+import hashlib
+import struct
+import time
+
+from runtime.links.dialect import swarm as dialect
+from runtime.links.mavlink_signing import signing_timestamp
+
+__all__ = ["split_mavlink_frames", "build_mavlink_frame"]
 
 _HEADER_BYTES = 10
 _CRC_BYTES = 2
@@ -20,3 +27,20 @@ def split_mavlink_frames(datagram: bytes) -> list[bytes]:
         frames.append(datagram[pos : pos + size])
         pos += size
     return frames
+
+
+def build_mavlink_frame(msgid: int, payload: bytes, sysid: int, compid: int, key: bytes | None = None,
+                        seq: int = 0) -> bytes:
+    """A correctly framed MAVLink 2 frame (valid CRC; signed now with ``key`` if given) around any payload.
+
+    The payload need not be a valid message: that is the point (a parser must refuse or ignore it).
+    """
+    flags = _FLAG_SIGNED if key is not None else 0x00
+    header = struct.pack("<BBBBBBBHB", 0xFD, len(payload), flags, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
+    crc = dialect.x25crc(header[1:] + payload)
+    crc.accumulate(bytes((dialect.mavlink_map[msgid].crc_extra,)))
+    frame = header + payload + struct.pack("<H", crc.crc)
+    if key is not None:
+        frame += bytes((0,)) + signing_timestamp(time.time()).to_bytes(6, "little")
+        frame += hashlib.sha256(key + frame).digest()[:6]
+    return frame
