@@ -61,14 +61,14 @@ import torch
 from runtime.contract import CONTRACT_V1, Contract, contract_diff
 from runtime.errors import ConfigError
 from runtime.files import atomic_output, atomic_write_text
-from sim_bridge.world.env import EnvConfig, SwarmEnv
-from sim_bridge.world.rewards import RewardConfig, thesis_reward
+from sim_bridge.world.env import SwarmEnv
+from sim_bridge.world.rewards import RewardConfig
 from sim_bridge.world.tasks import TaskSpec, get_task
-from sim_bridge.world.twin import TwinConfig
+from training.acting import EpisodeReward, choose_actions, draw_episode_conditions, make_env
 from training.algorithm import DoubleDQN
 from training.config import TrainConfig, check_known_keys, config_from_mapping, config_to_dict
 from training.provenance import source_commit
-from training.exploration import boltzmann_action, epsilon_greedy_action, linear_temperature
+from training.exploration import linear_temperature
 from training.replay import PrioritizedReplay, linear_beta
 
 __all__ = ["Trainer", "EpisodeMetrics", "METRIC_FIELDS", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "episode_seed"]
@@ -129,6 +129,9 @@ def reward_task(task: TaskSpec, overrides: dict[str, float]) -> TaskSpec | None:
 
 class Trainer:
     """Runs a :class:`TrainConfig` into an output folder; see the module docstring."""
+
+    #: the type of a metrics.csv row (a runner that records more per episode subclasses it)
+    metrics_type: type[EpisodeMetrics] = EpisodeMetrics
 
     def __init__(
         self,
@@ -231,21 +234,7 @@ class Trainer:
         stage = self.config.stages[stage_idx]
         key = (stage.robots, stage.steps_per_episode, profile, spread)
         if key not in self._envs:
-            twin = None
-            if spread is not None:
-                twin = TwinConfig(n_robots=stage.robots, start_spread_factor=spread)
-            self._envs[key] = SwarmEnv(
-                EnvConfig(
-                    task=self.config.task,
-                    n_robots=stage.robots,
-                    max_steps=stage.steps_per_episode,
-                    faults=profile,
-                    end_on_collision=self.config.runner.end_on_collision,
-                    completed_total=self.config.runner.completed_total,
-                    twin=twin,
-                ),
-                self.contract,
-            )
+            self._envs[key] = make_env(self.config, self.contract, stage, profile, spread)
         return self._envs[key]
 
     def _run_episode(self, stage_idx: int, episode: int, started: float) -> EpisodeMetrics:
@@ -253,35 +242,21 @@ class Trainer:
         stage = cfg.stages[stage_idx]
         runner = cfg.runner
         temperature = linear_temperature(stage.initial_temperature, episode, stage.episodes)
-        profiles = runner.fault_profiles
-        profile = profiles[int(self.explore_rng.integers(len(profiles)))] if len(profiles) > 1 else profiles[0]
-        spreads = stage.start_spread_factors
-        spread = spreads[int(self.explore_rng.integers(len(spreads)))] if spreads else stage.start_spread_factor
+        profile, spread = draw_episode_conditions(self.explore_rng, runner, stage)
         env = self._env(stage_idx, profile, spread)
         obs, info = env.reset(seed=episode_seed(cfg.seed, stage_idx, episode))
         batch_size = cfg.learner.batch_size
         warmup = max(batch_size, runner.min_replay_before_learning)
         rewards_sum, dts, losses, collisions = 0.0, [], [], 0
-        # D_i(t) of the reward's own task (preset reward_task_params), carried from step to step
-        reward_d = None if self.reward_task is None else self.reward_task.discrepancy(info["poses"][:, :2])
+        step_reward = EpisodeReward(self.reward_task, self.reward_config, info)
         end_reason, steps = "step_limit", 0
         for t in range(stage.steps_per_episode):
             q = self.algo.q_values(obs)  # [n, 5]
-            if runner.exploration == "boltzmann":
-                actions = boltzmann_action(q, temperature, self.explore_rng, runner.min_temperature)
-            else:
-                actions = epsilon_greedy_action(q, temperature, self.explore_rng)
+            actions = choose_actions(q, temperature, self.explore_rng, runner)
             alive = info["alive"]
             prev_positions = info["poses"][:, :2]
             next_obs, terminated, truncated, info = env.step(actions)
-            if self.reward_task is None:  # the thesis reward from the task's own discrepancy
-                d_now, d_prev, d_only_moved = info["discrepancy"], info["discrepancy_prev"], info["discrepancy_only_moved"]
-            else:  # same formula, discrepancy with the preset's reward_task_params
-                positions = info["poses"][:, :2]
-                d_prev, d_now = reward_d, self.reward_task.discrepancy(positions)
-                d_only_moved = self.reward_task.discrepancy_only_moved(prev_positions, positions)
-                reward_d = d_now
-            reward = thesis_reward(d_now, d_prev, d_only_moved, info["moved"], info["collided"], self.reward_config)  # [n]
+            reward = step_reward.step(prev_positions, info)  # [n]
             live = np.flatnonzero(alive)
             self.replay.add_batch(obs[live], actions[live], reward[live], next_obs[live], np.full(live.size, terminated))
             beta = linear_beta((episode + t / stage.steps_per_episode) / stage.episodes, cfg.replay.beta_start, cfg.replay.beta_end)
@@ -371,11 +346,11 @@ class Trainer:
             "replay_file": replay_name,
             "next_stage": self.next_stage,
             "next_episode": self.next_episode,
-            "metrics_csv": _metrics_csv(self.metrics),
+            "metrics_csv": _metrics_csv(self.metrics, self.metrics_type),
         }
         with atomic_output(self.out_dir / "checkpoint.pt") as tmp:
             torch.save(state, tmp)
-        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics))
+        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics, self.metrics_type))
         for old in self.out_dir.glob("replay-*.npz"):
             if old.name != replay_name:
                 old.unlink(missing_ok=True)
@@ -388,7 +363,7 @@ class Trainer:
         self.explore_rng.bit_generator.state = json.loads(state["explore_rng"])
         self.next_stage = int(state["next_stage"])
         self.next_episode = int(state["next_episode"])
-        self.metrics = _metrics_from_csv(state["metrics_csv"])
+        self.metrics = _metrics_from_csv(state["metrics_csv"], self.metrics_type)
         if self.metrics:
             self._wall_offset_s = self.metrics[-1].wall_s
         log.info("resumed %s at stage %d episode %d", self.out_dir, self.next_stage + 1, self.next_episode + 1)
@@ -412,7 +387,7 @@ class Trainer:
         path = self.out_dir / "model.pt"
         with atomic_output(path) as tmp:
             torch.save(state, tmp)
-        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics))
+        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics, self.metrics_type))
         return path
 
     def _write_plot(self) -> None:
@@ -447,23 +422,29 @@ def summarise(metrics: list[EpisodeMetrics]) -> dict[str, Any]:
     }
 
 
-def _metrics_csv(metrics: list[EpisodeMetrics]) -> str:
+def _metrics_csv(metrics: list[EpisodeMetrics], row_type: type[EpisodeMetrics] = EpisodeMetrics) -> str:
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=METRIC_FIELDS, lineterminator="\n")
+    writer = csv.DictWriter(buf, fieldnames=[f.name for f in dataclasses.fields(row_type)], lineterminator="\n")
     writer.writeheader()
     for m in metrics:
         writer.writerow(m.row())
     return buf.getvalue()
 
 
-def _metrics_from_csv(text: str) -> list[EpisodeMetrics]:
-    """The rows :func:`_metrics_csv` wrote, each column parsed by its name (any column order)."""
+def _metrics_from_csv(text: str, row_type: type[EpisodeMetrics] = EpisodeMetrics) -> list[EpisodeMetrics]:
+    """The rows :func:`_metrics_csv` wrote, each column parsed by its name (any column order).
+
+    A column whose field has a default may be missing (rows of a runner that recorded less).
+    """
     reader = csv.DictReader(io.StringIO(text))
     if reader.fieldnames is None:
         return []
-    if sorted(reader.fieldnames) != sorted(METRIC_FIELDS):
-        raise ConfigError(f"metrics columns {reader.fieldnames} are not this runner's {list(METRIC_FIELDS)}")
-    return [EpisodeMetrics(**{k: _METRIC_TYPES[k](v) for k, v in row.items()}) for row in reader]
+    fields = dataclasses.fields(row_type)
+    required = {f.name for f in fields if f.default is dataclasses.MISSING}
+    if not required <= set(reader.fieldnames) <= {f.name for f in fields}:
+        raise ConfigError(f"metrics columns {reader.fieldnames} are not this runner's {[f.name for f in fields]}")
+    types = _METRIC_TYPES if row_type is EpisodeMetrics else typing.get_type_hints(row_type)
+    return [row_type(**{k: types[k](v) for k, v in row.items()}) for row in reader]
 
 
 def _load_torch(path: Path) -> dict[str, Any]:
