@@ -61,6 +61,7 @@ import numpy as np
 from runtime.contract import CONTRACT_V1, Action, Contract, ObservationWindow, RobotStep, build_robot_step, readings_from_distances
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import REASON_NAMES, REASON_NONE, GuardConfig, SafetyGuard
+from runtime.identity import is_other_instance, new_instance
 from runtime.links.base import Link, LinkClosedError, LinkError
 from runtime.messages import (
     MAX_ROBOT_ID,
@@ -72,7 +73,7 @@ from runtime.messages import (
     SensorFrame,
     WheelCommand,
 )
-from runtime.neighbours import NeighbourTable
+from runtime.neighbours import Hearing, NeighbourTable
 from runtime.protocol import FAILSAFE_TAU, HEARTBEAT_PERIOD_S
 from runtime.triggers import FrameArrival, LockstepTrigger, RealtimeTrigger, TickActions, Trigger
 
@@ -101,7 +102,9 @@ class RuntimeConfig:
     SensorFrame (must exceed the bridge's own collection timeout, or robots act before
     their neighbours' states arrive).  ``max_ticks``: stop (sending stop) after this many
     policy steps; None = run until asked to stop.  ``guard``: the safety guard between the
-    policy and the wheels (:mod:`runtime.guard`; on by default, None = off).
+    policy and the wheels (:mod:`runtime.guard`; on by default, None = off).  ``instance``:
+    the nonce this runtime's Heartbeats carry (:mod:`runtime.identity`); None draws a fresh
+    one, as every process start should.
     """
 
     robot_id: int
@@ -111,11 +114,15 @@ class RuntimeConfig:
     max_ticks: int | None = None
     contract: Contract = CONTRACT_V1
     guard: GuardConfig | None = field(default_factory=GuardConfig)
+    instance: int | None = None
 
     def __post_init__(self) -> None:
         rid = self.robot_id
         if not isinstance(rid, int) or isinstance(rid, bool) or not 1 <= rid <= MAX_ROBOT_ID:
             raise ConfigError(f"robot id must be an integer in 1..{MAX_ROBOT_ID}; got {rid!r}")
+        inst = self.instance
+        if inst is not None and (not isinstance(inst, int) or isinstance(inst, bool) or not 0 < inst < 1 << 32):
+            raise ConfigError(f"instance must be None or an integer in 1..{(1 << 32) - 1}; got {inst!r}")
         for name in ("lockstep_timeout_s", "heartbeat_period_s"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not value > 0 or not math.isfinite(value):
@@ -147,6 +154,8 @@ class RuntimeStats:
     frames_old: int = 0  # duplicate seq (ignored)
     restarts: int = 0  # a frame seq went back: the firmware restarted; window reset
     neighbour_states: int = 0
+    neighbour_states_future: int = 0  # stamped more than a tick ahead of my clock: refused or forgotten
+    neighbour_states_expired: int = 0  # held states forgotten for their age
     heartbeats: int = 0  # heartbeats heard (markers included)
     markers: int = 0  # lockstep round markers acted on
     markers_unmatched: int = 0  # bridge heartbeats that were no marker for the pending tick
@@ -178,6 +187,14 @@ class _TickLog:
         self._links = links
         self._log = log
 
+    def write_start(self, mode: str, tau_s: float, contract: Contract, now_s: float) -> None:
+        """The first line: mode, tau, both links' addresses, the contract's fingerprint."""
+        neighbour = self._links.get("neighbour")
+        self.write({
+            "event": "start", "mode": mode, "tau_s": tau_s, "firmware_link": self._links["firmware"].address,
+            "neighbour_link": neighbour.address if neighbour is not None else None, "contract": contract.fingerprint(),
+        }, now_s)
+
     def write(self, entry: dict[str, Any], now_s: float) -> None:
         if self.stream is None:
             return
@@ -188,7 +205,8 @@ class _TickLog:
             # one write per line: a line-buffered file never holds half a record on SIGTERM
             self.stream.write(json.dumps(line, separators=(",", ":"), allow_nan=False) + "\n")
         except (OSError, ValueError) as exc:
-            self._log.error("tick log write failed (%s); logging to it stops", exc)
+            # a full disk must not stop the robot's loop (nor its stop): one warning, no more lines
+            self._log.warning("tick log write failed (%s); the control loop goes on without it", exc)
             self.stream = None
 
 
@@ -278,6 +296,8 @@ class RobotRuntime:
         self._latest: FrameArrival | None = None
         self._last_command: WheelCommand | None = None
         self._heartbeat_seq = 0
+        self.instance = config.instance if config.instance is not None else new_instance()
+        self.duplicate_of: int | None = None  # another runtime's instance heard with our robot id
         now = clock()
         links = {"firmware": firmware_link, **({"neighbour": neighbour_link} if neighbour_link is not None else {})}
         self._tick_log = _TickLog(tick_log, config.robot_id, now, self.stats, links, self.log)
@@ -320,12 +340,13 @@ class RobotRuntime:
             if isinstance(record, SensorFrame):
                 self._on_frame(FrameArrival(record, now))
             elif isinstance(record, NeighbourState):
-                if self._neighbours.hear(record):
-                    self.stats.neighbour_states += 1
+                _hear_neighbour(self._neighbours, self.stats, self.log, record, self._latest, now)
             elif isinstance(record, Heartbeat):
                 self.stats.heartbeats += 1
                 if record.role is Role.BRIDGE:
                     self._trigger.on_bridge_heartbeat(record, now, from_link)
+                elif is_other_instance(record, self.config.robot_id, self.instance):
+                    self._on_duplicate(record, now)
             # a WheelCommand heard back (e.g. on a shared bus) is not for us
         except (LinkClosedError, KeyboardInterrupt):
             raise
@@ -367,17 +388,7 @@ class RobotRuntime:
     def run(self) -> None:
         """Receive, act and keep time until :meth:`request_stop` or ``max_ticks``; then stop and close."""
         self._receivers.start()
-        self._tick_log.write(
-            {
-                "event": "start",
-                "mode": self._trigger.mode,
-                "tau_s": self.config.tau_s,
-                "firmware_link": self.firmware_link.address,
-                "neighbour_link": self.neighbour_link.address if self.neighbour_link is not None else None,
-                "contract": self.contract.fingerprint(),
-            },
-            self.clock(),
-        )
+        self._tick_log.write_start(self._trigger.mode, self.config.tau_s, self.contract, self.clock())
         try:
             while not self._stopping:
                 self.poll(self.clock())
@@ -438,6 +449,16 @@ class RobotRuntime:
         self.stats.frames += 1
         self._latest = arrival
         self._trigger.on_frame(arrival)
+
+    def _on_duplicate(self, heartbeat: Heartbeat, now: float) -> None:
+        """Another runtime speaks for our robot id: stop the robot and end the loop (the CLI exits with code 3)."""
+        if self.duplicate_of is not None:
+            return
+        self.duplicate_of = heartbeat.instance
+        self.log.error("robot id %d is also used by another runtime (instance %08x; this one is %08x): "
+                       "stopping the robot and exiting", self.config.robot_id, heartbeat.instance, self.instance)
+        self.send_stop("duplicate_id", now)
+        self.request_stop()
 
     # ---- acting ----------------------------------------------------------------------------
     def _restart_window(self) -> None:
@@ -530,7 +551,7 @@ class RobotRuntime:
 
     def _send_heartbeat(self, now: float) -> None:
         status = RobotStatus.STOPPED_BY_TIMEOUT if self._trigger.in_failsafe else RobotStatus.OK
-        hb = Heartbeat(self.config.robot_id, self._heartbeat_seq, Role.RUNTIME, status)
+        hb = Heartbeat(self.config.robot_id, self._heartbeat_seq, Role.RUNTIME, status, self.instance)
         self._heartbeat_seq = (self._heartbeat_seq + 1) % (1 << 32)
         for link in (self.firmware_link, self.neighbour_link):
             if link is not None:
@@ -544,9 +565,25 @@ def _make_trigger(config: RuntimeConfig, actions: TickActions, neighbours: Neigh
                   log: logging.Logger, clock: Callable[[], float], start_s: float) -> Trigger:
     """The mode's trigger.  With the neighbour table's age rule, the only place the loop reads ``config.lockstep``."""
     if config.lockstep:
-        return LockstepTrigger(actions, stats, log, robot_id=config.robot_id, timeout_s=config.lockstep_timeout_s)
+        return LockstepTrigger(actions, stats, log, robot_id=config.robot_id, timeout_s=config.lockstep_timeout_s,
+                               neighbours=neighbours)
     return RealtimeTrigger(actions, neighbours, stats, log, clock, tau_s=config.tau_s,
                            failsafe_after_s=config.failsafe_after_s, start_s=start_s)
+
+
+def _hear_neighbour(table: NeighbourTable, stats: RuntimeStats, log: logging.Logger, state: NeighbourState,
+                    latest: FrameArrival | None, now_s: float) -> None:
+    """Give ``state`` to the table, judged by my clock from my ``latest`` frame (none yet: not judged); count it."""
+    clock = None if latest is None else table.my_clock_s(latest.frame.time_s, now_s - latest.rx_s)
+    heard = table.hear(state, clock)
+    if heard is Hearing.HEARD:
+        stats.neighbour_states += 1
+    elif heard is Hearing.FUTURE:
+        stats.neighbour_states_future += 1
+        if stats.neighbour_states_future == 1 or stats.neighbour_states_future % 100 == 0:
+            assert clock is not None
+            log.warning("NeighbourState of robot %d stamped %.3f s ahead of my clock refused (%d so far)",
+                        state.robot_id, state.time_s - clock, stats.neighbour_states_future)
 
 
 def _tick_inputs(frame: SensorFrame, states: list[NeighbourState], ages_s: np.ndarray, step: RobotStep,

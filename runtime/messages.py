@@ -28,12 +28,15 @@ __all__ = [
     "HEARTBEAT_ROLES",
     "Record",
     "MAX_ROBOT_ID",
+    "NO_INSTANCE",
     "BROADCAST_ID",
     "MAX_POSITION_M",
     "MAX_YAW_RAD",
 ]
 
 MAX_ROBOT_ID = 250
+#: Heartbeat.instance of a sender that has no instance nonce.
+NO_INSTANCE = 0
 #: Destination id meaning "every robot" (MAVLink's target_system 0 convention).
 BROADCAST_ID = 0
 _SEQ_LIMIT = 1 << 32
@@ -222,18 +225,28 @@ class NeighbourState:
 
 @dataclass(frozen=True)
 class Heartbeat:
-    """Both ways, 1 Hz: liveness and state.  ``role`` is the sender's, one of :data:`HEARTBEAT_ROLES`."""
+    """Both ways, 1 Hz: liveness and state.  ``role`` is the sender's, one of :data:`HEARTBEAT_ROLES`.
+
+    ``instance`` tells two processes speaking for the same robot id apart: a random nonzero
+    uint32 drawn when the sending process starts (every ``swarm-runtime`` sends one), or
+    :data:`NO_INSTANCE` (0) from a sender that has none.  A runtime that hears a runtime
+    Heartbeat with its own robot id and another instance knows the id is used twice.
+    """
 
     robot_id: int
     seq: int
     role: Role = Role.RUNTIME
     status: RobotStatus = RobotStatus.OK
+    instance: int = NO_INSTANCE
 
     def __post_init__(self) -> None:
         _check_id("robot_id", self.robot_id)
         _check_seq(self.seq)
         object.__setattr__(self, "role", _enum(Role, "role", self.role, HEARTBEAT_ROLES))
         object.__setattr__(self, "status", _enum(RobotStatus, "status", self.status))
+        inst = self.instance
+        if not isinstance(inst, int) or isinstance(inst, bool) or not 0 <= inst < _SEQ_LIMIT:
+            raise MessageError(f"instance must be an integer in 0..{_SEQ_LIMIT - 1}; got {inst!r}")
 
 
 Record = SensorFrame | WheelCommand | NeighbourState | Heartbeat

@@ -28,7 +28,7 @@ from runtime.neighbours import NeighbourTable
 if TYPE_CHECKING:  # the loop imports this module; only the type is needed here
     from runtime.loop import RuntimeStats
 
-__all__ = ["FrameArrival", "TickActions", "Trigger", "RealtimeTrigger", "LockstepTrigger"]
+__all__ = ["FrameArrival", "TickActions", "Trigger", "RealtimeTrigger", "LockstepTrigger", "forget_neighbours"]
 
 #: Real time: a tick is placed this fraction of tau after the frame it is for.
 PHASE_OFFSET_TAU = 0.25
@@ -96,7 +96,8 @@ class RealtimeTrigger:
     its tick the next tick is moved to a quarter tau after that frame's successor is due, so
     a frame is acted on within about tau/4.  A tick that ends after the next one was due, or
     one skipped because the loop stalled, is a deadline miss.  Before each step, neighbour
-    states older than ``FORGET_AFTER_S`` by the robot's clock are forgotten.
+    states older than ``FORGET_AFTER_S`` (or more than a tick ahead) by the robot's clock are
+    forgotten (:func:`forget_neighbours`).
     """
 
     mode = "realtime"
@@ -170,7 +171,7 @@ class RealtimeTrigger:
         arrival = self._unacted
         if arrival is not None:
             self._unacted = None
-            self._neighbours.forget_old(arrival.frame.time_s + (now - arrival.rx_s))
+            forget_neighbours(self._neighbours, self._stats, arrival, now)
             self._actions.act(arrival, now, trigger="timer", trigger_rx_s=slot)
             if now - arrival.rx_s > 0.5 * tau:
                 # lock the phase: act a quarter tau after the next frame is due, not up to tau later
@@ -207,13 +208,16 @@ class LockstepTrigger:
     other bridge heartbeat is counted as unmatched.  A new frame before the marker abandons
     the pending tick.  No silence failsafe: the twin only moves when the bridge steps it, and
     a late stop carrying the current seq could overwrite the tick's command at the bridge.
+    Before each step the ``neighbours`` table (when given) forgets as in real time, by the
+    frame's own time (:func:`forget_neighbours`).
     """
 
     mode = "lockstep"
 
     def __init__(self, actions: TickActions, stats: RuntimeStats, log: logging.Logger, *,
-                 robot_id: int, timeout_s: float) -> None:
+                 robot_id: int, timeout_s: float, neighbours: NeighbourTable | None = None) -> None:
         self._actions = actions
+        self._neighbours = neighbours
         self._stats = stats
         self._log = log
         self._robot_id = robot_id
@@ -271,4 +275,13 @@ class LockstepTrigger:
         assert pending is not None
         self._pending = None
         self._marker_deadline_s = math.inf
+        if self._neighbours is not None:
+            forget_neighbours(self._neighbours, self._stats, pending, now_s)
         self._actions.act(pending, now_s, trigger=trigger, trigger_rx_s=trigger_rx_s)
+
+
+def forget_neighbours(table: NeighbourTable, stats: RuntimeStats, arrival: FrameArrival, now_s: float) -> None:
+    """Before acting on ``arrival`` at ``now_s``: forget what ``table`` holds too old or too far ahead, counted."""
+    forgotten = table.forget_old(table.my_clock_s(arrival.frame.time_s, now_s - arrival.rx_s))
+    stats.neighbour_states_expired += forgotten.expired
+    stats.neighbour_states_future += forgotten.future

@@ -7,7 +7,7 @@ import pytest
 
 from runtime.contract import CONTRACT_V1, Contract, build_robot_step
 from runtime.messages import NeighbourState
-from runtime.neighbours import FORGET_AFTER_S, NeighbourTable
+from runtime.neighbours import FORGET_AFTER_S, Forgotten, Hearing, NeighbourTable
 
 ME = 3
 TAU = CONTRACT_V1.tau_s
@@ -45,6 +45,41 @@ def test_table_forgets_states_older_than_ten_seconds_by_my_clock():
     table.hear(state(6, 1, 0.5))
     table.forget_old(FORGET_AFTER_S + 0.5)  # robot 6 is exactly 10 s old: kept
     assert [s.robot_id for s in table.held()] == [6]
+
+
+def test_a_state_more_than_one_tick_ahead_of_my_clock_is_refused_and_cannot_hide_the_neighbour():
+    table = NeighbourTable(ME, TAU, whole_tick_ages=True)
+    genuine = state(5, 10, 2.0)
+    assert table.hear(genuine, my_clock_s=2.0) is Hearing.HEARD
+    assert table.hear(state(5, 11, 4_294_967.0), my_clock_s=2.0) is Hearing.FUTURE  # the far-future stamp
+    assert not table.hear(state(5, 11, 2.0 + TAU + 0.001), my_clock_s=2.0)  # just over a tick: refused too
+    assert table.held() == [genuine]
+    # exactly one tick ahead (in lockstep a neighbour's state of tick t may come before my frame t),
+    # computed by another process in floating point: kept
+    ahead = state(5, 11, 11 * 0.2)  # 2.2000000000000006 - 2.0 > 0.2
+    assert table.hear(ahead, my_clock_s=10 * 0.2) is Hearing.HEARD and table.held() == [ahead]
+    assert table.hear(state(ME, 1, 9e6), my_clock_s=2.0) is Hearing.OWN
+
+
+def test_a_state_heard_before_i_had_a_clock_is_forgotten_once_it_is_far_ahead_or_old():
+    table = NeighbourTable(ME, TAU, whole_tick_ages=False)
+    assert table.hear(state(5, 1, 4_294_967.0))  # no frame yet: nothing to judge it by
+    table.hear(state(6, 1, 0.5))
+    table.hear(state(7, 1, 11.0))
+    assert table.forget_old(11.0) == Forgotten(expired=1, future=1)
+    assert [s.robot_id for s in table.held()] == [7]
+    table.hear(state(5, 2, 11.0), my_clock_s=11.0)  # the genuine robot 5 is back in the table
+    assert [s.robot_id for s in table.held()] == [5, 7]
+
+
+def test_a_spoofed_state_slightly_newer_than_the_genuine_one_wins_until_the_genuine_one_overtakes_it():
+    # the limit of an unsigned link: nothing tells a state 0.15 s ahead from jitter
+    table = NeighbourTable(ME, TAU, whole_tick_ages=False)
+    table.hear(state(5, 10, 2.0), my_clock_s=2.05)
+    spoof = state(5, 10, 2.15, x=9.0)
+    assert table.hear(spoof, my_clock_s=2.05) and table.held() == [spoof]
+    table.hear(state(5, 11, 2.2), my_clock_s=2.25)
+    assert table.held() == [state(5, 11, 2.2)]
 
 
 def test_lockstep_ages_are_whole_ticks_as_the_twin_computes_them():
