@@ -31,6 +31,10 @@ __all__ = [
     "SIL_PORT_BASE",
     "CAN_UDP_GROUP",
     "CAN_UDP_PORT",
+    "MAVLINK_PEER_REPIN_SILENCE_S",
+    "MAVLINK_MAX_DATAGRAM_BYTES",
+    "MAVLINK_MAX_FRAMES_PER_DATAGRAM",
+    "MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM",
     "check_port_base",
     "sil_firmware_address",
 ]
@@ -52,6 +56,24 @@ SIL_PORT_BASE = {"mavlink": 14600, "can": 43200}
 #: with one port per robot, so each robot has a bus of its own).
 CAN_UDP_GROUP = "239.74.163.2"
 CAN_UDP_PORT = 43113
+
+# ---- MAVLink peers and parse limits (docs/protocol_mavlink.md sections 3 and 6) ----------------
+#: A ``udpin`` link pins its reply address to the first peer it heard.  Another address takes
+#: the pin over only after the pinned one sent no frame fit to pin for longer than this: one
+#: heartbeat period, which a live peer never lets pass in silence (it sends a Heartbeat every
+#: HEARTBEAT_PERIOD_S and, while it runs, a record every tick), while a killed or restarted one does.
+MAVLINK_PEER_REPIN_SILENCE_S = HEARTBEAT_PERIOD_S
+#: The largest UDP datagram a MAVLink link parses: the payload of one unfragmented IPv4 datagram
+#: on Ethernet (1500-byte MTU - 20 IP - 8 UDP).  One record is one datagram and the largest,
+#: a signed SensorFrame, is 619 bytes; a longer datagram is dropped unread.
+MAVLINK_MAX_DATAGRAM_BYTES = 1472
+#: The most frames one datagram may hold (a record's frames: a SensorFrame is 11); the rest
+#: of a datagram beyond them is dropped.
+MAVLINK_MAX_FRAMES_PER_DATAGRAM = 16
+#: The most false frame starts (a magic byte that begins no valid frame) one datagram may
+#: cost before the rest of it is dropped: every false start is a resynchronisation, so
+#: without a cap a datagram of magic bytes would cost one frame check per byte.
+MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM = 8
 
 
 def check_port_base(port_base: int, n_robots: int) -> int:

@@ -36,9 +36,15 @@ from runtime.errors import ConfigError
 from runtime.links.base import MalformedFrame, RejectedFrame
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_assembly import PART_MESSAGE_IDS, SensorFrameAssembler
-from runtime.links.mavlink_framer import MAGIC_V2, MavlinkFramer, message_id, parse_message
-from runtime.links.mavlink_mapping import ROLE_COMPONENT, MavlinkMapper
-from runtime.links.mavlink_signing import FrameSigner, FrameVerifier, SigningConfig
+from runtime.links.mavlink_framer import MAGIC_V2, MavlinkFramer, ParseLimitExceeded, message_id, parse_message
+from runtime.links.mavlink_mapping import (
+    COMPONENT_FIRMWARE,
+    COMPONENT_NEIGHBOUR,
+    COMPONENT_RUNTIME,
+    ROLE_COMPONENT,
+    MavlinkMapper,
+)
+from runtime.links.mavlink_signing import FrameSigner, FrameVerifier, ReplayGuard, SigningConfig
 from runtime.messages import (
     BROADCAST_ID,
     MAX_ROBOT_ID,
@@ -94,13 +100,17 @@ class CodecCounters:
     types, other robots' traffic, ground stations); ``echoes``: own frames heard back
     (multicast loopback); ``incomplete``: sensor frames not delivered because a part was
     missing; ``internal_errors``: exceptions from the decoder turned into MalformedFrame
-    (should stay 0; the fuzz tests check it).
+    (should stay 0; the fuzz tests check it); ``oversize``: datagrams over the size limit,
+    dropped unread; ``over_budget``: datagrams whose rest was dropped at the frame or
+    false-start budget (both limits in :mod:`runtime.protocol`; each also counts as malformed).
     """
 
     ignored: int = 0
     echoes: int = 0
     incomplete: int = 0
     internal_errors: int = 0
+    oversize: int = 0
+    over_budget: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -130,6 +140,11 @@ class MavlinkCodec:
     ``framing="datagram"`` treats every :meth:`feed` as whole frames (UDP); ``"stream"``
     keeps partial frames between calls (serial).  ``clock`` (UNIX seconds) drives signing
     timestamps; ``monotonic`` the time_boot_ms of frames whose record has no time.
+    ``replay_guard``: the signing replay state shared with the other ends of this process
+    (default: one of its own); the codec holds a signing link id in it until :meth:`release`.
+
+    A bridge may be given a ``robot_id``: it then answers only that robot's runtime (see
+    :meth:`answers_to`), as the bridge's link for one robot's firmware does.
     """
 
     def __init__(
@@ -142,6 +157,7 @@ class MavlinkCodec:
         framing: str = "datagram",
         clock: Callable[[], float] = time.time,
         monotonic: Callable[[], float] = time.monotonic,
+        replay_guard: ReplayGuard | None = None,
     ) -> None:
         self.role = _parse_role(role)
         if robot_id is None and self.role.needs_robot_id:
@@ -162,16 +178,24 @@ class MavlinkCodec:
         self.framer = MavlinkFramer(stream=framing == "stream")
         self.mapper = MavlinkMapper(contract, monotonic)
         self._assembler = SensorFrameAssembler(contract.n_sensors)
-        self._signer = FrameSigner(signing, clock) if signing is not None else None
-        self._verifier = FrameVerifier(signing, clock) if signing is not None else None
+        self._signer: FrameSigner | None = None
+        self._verifier: FrameVerifier | None = None
+        self._guard: ReplayGuard | None = None
+        #: the signing link id this end holds in its replay guard (None without signing)
+        self.signing_link_id: int | None = None
+        if signing is not None:
+            self._guard = replay_guard if replay_guard is not None else ReplayGuard()
+            self.signing_link_id = self._guard.claim_link_id(signing.link_id)
+            self._signer = FrameSigner(signing, clock, self._guard, self.signing_link_id)
+            self._verifier = FrameVerifier(signing, clock, self._guard, self.signing_link_id)
         # packs every frame (its srcSystem and seq are set per frame)
         self._packer = dialect.MAVLink(None, srcSystem=robot_id or 0, srcComponent=self.component_id)
         self._tx_seq: dict[int, int] = {}
         self._rx_seq: dict[tuple[int, int], int] = {}
-        #: frames of the last :meth:`feed` that passed CRC and signature (records or not) and
-        #: come from a sender this end may answer: for firmware and runtime, its own robot;
-        #: for the other roles, anyone.  A ``udpin`` link learns its peer from these.
-        self.last_feed_verified = 0
+        #: (system id, component id) of the first frame of the last :meth:`feed` that passed
+        #: CRC and signature and comes from the peer this end answers (:meth:`answers_to`);
+        #: None if none did.  A ``udpin`` link learns and pins its reply address from it.
+        self.last_feed_peer: tuple[int, int] | None = None
 
     # ---- encoding --------------------------------------------------------------------------
     def encode(self, record: Record) -> bytes:
@@ -213,6 +237,31 @@ class MavlinkCodec:
             frame = self._signer.sign(frame, msg.crc_extra)
         return frame
 
+    # ---- peers -----------------------------------------------------------------------------
+    def answers_to(self, system_id: int, component_id: int) -> bool:
+        """Whether frames from (system, component) come from the peer this end talks to.
+
+        A runtime talks to its robot's firmware (component 1), a firmware to its robot's
+        runtime (191), a bridge to runtimes (191; only its robot's when it has a robot id),
+        a neighbour channel to other robots' neighbour channels (192).  Only such a frame,
+        verified, may teach a ``udpin`` link its reply address: a NeighbourState relayed
+        or replayed from elsewhere, or another robot's traffic, never does.
+        """
+        role = self.role
+        if role is Role.RUNTIME:
+            return system_id == self.robot_id and component_id == COMPONENT_FIRMWARE
+        if role is Role.FIRMWARE:
+            return system_id == self.robot_id and component_id == COMPONENT_RUNTIME
+        if role is Role.BRIDGE:
+            return component_id == COMPONENT_RUNTIME and self.robot_id in (None, system_id)
+        return component_id == COMPONENT_NEIGHBOUR and system_id != self.robot_id
+
+    def release(self) -> None:
+        """Give this end's signing link id back to its replay guard (the link closed).  Idempotent."""
+        if self._guard is not None and self.signing_link_id is not None:
+            self._guard.release_link_id(self.signing_link_id)
+            self._guard = None
+
     # ---- decoding --------------------------------------------------------------------------
     def feed(self, data: bytes | bytearray | memoryview) -> list[Decoded]:
         """Everything ``data`` decodes to, in order: records, errors (as values), sequence gaps.
@@ -221,7 +270,7 @@ class MavlinkCodec:
         :class:`RejectedFrame` instances.  In datagram framing, bytes left over after the
         last complete frame are one MalformedFrame; in stream framing they wait for more.
         """
-        self.last_feed_verified = 0
+        self.last_feed_peer = None
         return self._decode_all(self.framer.feed(data))
 
     def decode(self, frame: bytes | bytearray) -> Record | None:
@@ -230,7 +279,7 @@ class MavlinkCodec:
         Raises the first MalformedFrame or RejectedFrame met; independent of the framing
         (the stream buffer is untouched).  For tests and benchmarks.
         """
-        self.last_feed_verified = 0
+        self.last_feed_peer = None
         record = None
         for item in self._decode_all(self.framer.split(frame)):
             if isinstance(item, (MalformedFrame, RejectedFrame)):
@@ -243,6 +292,11 @@ class MavlinkCodec:
         out: list[Decoded] = []
         for item in framed:
             if isinstance(item, MalformedFrame):
+                if isinstance(item, ParseLimitExceeded):
+                    if item.limit == "datagram_bytes":
+                        self.counters.oversize += 1
+                    else:
+                        self.counters.over_budget += 1
                 out.append(item)
             else:
                 self._decode_frame_into(item, out)
@@ -274,8 +328,8 @@ class MavlinkCodec:
         sysid, compid, seq = frame[5], frame[6], frame[4]
         if self._verifier is not None:
             self._verifier.verify(frame, sysid, compid)
-        if self.role in (Role.BRIDGE, Role.NEIGHBOUR) or sysid == self.robot_id:
-            self.last_feed_verified += 1
+        if self.last_feed_peer is None and self.answers_to(sysid, compid):
+            self.last_feed_peer = (sysid, compid)
         if self._is_echo(sysid, compid):
             self.counters.echoes += 1
             return None
@@ -310,7 +364,8 @@ class MavlinkCodec:
         if msgid == dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             if self.role is Role.FIRMWARE:
                 self._check_command_destination(msg)
-            return self.mapper.wheel_command(msg, sysid, self.robot_id)
+            # a command to every robot is the firmware's own; a bridge files it under its sender
+            return self.mapper.wheel_command(msg, sysid, self.robot_id if self.role is Role.FIRMWARE else None)
         return self.mapper.neighbour_state(msg, sysid)
 
     def _check_command_destination(self, msg: Any) -> None:

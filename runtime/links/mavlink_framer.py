@@ -7,6 +7,15 @@ Anything else is resynchronised over, one magic byte at a time, and reported as 
 :class:`MalformedFrame` per run of junk.  MAVLink 1 frames (magic ``0xFE``) are framed
 and CRC-checked as well, so the codec can *refuse* them rather than count them as noise.
 
+Parse limits (datagram framing only; the values live in :mod:`runtime.protocol`): a
+datagram longer than :data:`~runtime.protocol.MAVLINK_MAX_DATAGRAM_BYTES` is dropped unread,
+and parsing a datagram stops after :data:`~runtime.protocol.MAVLINK_MAX_FRAMES_PER_DATAGRAM`
+frames or :data:`~runtime.protocol.MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM` false frame starts
+(its rest is dropped).  Each cut is one :class:`ParseLimitExceeded` (a MalformedFrame), so no
+datagram costs more than a few valid frames: without them a datagram of magic bytes costs one
+frame check per byte.  A serial stream has no such cut (it would hide the frames after a burst
+of noise); the line's baud rate bounds what it can cost.
+
 The CRC is checked here, once.  :func:`parse_message` then unpacks the payload of an
 accepted frame into the generated dialect's message class without checking it again
 (pymavlink's own parser would recompute it, and would honour its ``MAV_IGNORE_CRC``
@@ -26,6 +35,11 @@ from typing import Any
 
 from runtime.links.base import MalformedFrame
 from runtime.links.dialect import swarm as dialect
+from runtime.protocol import (
+    MAVLINK_MAX_DATAGRAM_BYTES,
+    MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM,
+    MAVLINK_MAX_FRAMES_PER_DATAGRAM,
+)
 
 __all__ = [
     "MAGIC_V2",
@@ -36,6 +50,7 @@ __all__ = [
     "CRC_LEN",
     "SIGNATURE_LEN",
     "IFLAG_SIGNED",
+    "ParseLimitExceeded",
     "MavlinkFramer",
     "frame_crc",
     "message_id",
@@ -84,6 +99,18 @@ def _is_valid(frame: bytes) -> bool:
     return frame_crc(frame[1:end], msgtype.crc_extra) == _CRC.unpack_from(frame, end)[0]
 
 
+def _header_refused(buf: bytes | bytearray, pos: int) -> bool:
+    """Whether the MAVLink 2 header at ``buf[pos]`` already rules a frame out (unknown flags or message id).
+
+    The same rules as :func:`_is_valid`, read in place: a false start costs no copy and no CRC.
+    """
+    if buf[pos] != MAGIC_V2 or len(buf) - pos < HEADER_LEN_V2:
+        return False  # MAVLink 1, or a header cut short: :func:`_is_valid` decides
+    if buf[pos + 2] & ~IFLAG_SIGNED:
+        return True
+    return (buf[pos + 7] | (buf[pos + 8] << 8) | (buf[pos + 9] << 16)) not in dialect.mavlink_map
+
+
 def _frame_size(buf: bytes | bytearray, pos: int) -> int | None:
     """Bytes of the frame starting at ``buf[pos]`` (a magic byte), or None until its header arrived."""
     if buf[pos] == MAGIC_V2:
@@ -98,14 +125,27 @@ def _frame_size(buf: bytes | bytearray, pos: int) -> int | None:
     return HEADER_LEN_V1 + buf[pos + 1] + CRC_LEN
 
 
+class ParseLimitExceeded(MalformedFrame):
+    """Bytes dropped unparsed because a datagram broke a parse limit (see the module docstring).
+
+    ``limit`` names it: ``"datagram_bytes"`` (dropped unread), ``"frames"`` or
+    ``"false_starts"`` (the rest of the datagram dropped).
+    """
+
+    def __init__(self, message: str, limit: str) -> None:
+        super().__init__(message)
+        self.limit = limit
+
+
 class MavlinkFramer:
     """Bytes -> whole, CRC-valid MAVLink frames, in order, with :class:`MalformedFrame` for the junk between.
 
     ``stream=False`` (UDP): every :meth:`feed` is whole datagrams; bytes left after the
-    last frame are one MalformedFrame.  ``stream=True`` (serial): a partial frame, or a
-    short run of junk that more bytes may extend, waits for the next :meth:`feed`, so a
-    run of line noise is one MalformedFrame however the reads split it; at most about
-    :data:`MAX_FRAME_BYTES` are held.
+    last frame are one MalformedFrame, and the parse limits of the module docstring apply
+    (a :class:`ParseLimitExceeded` for each cut).  ``stream=True`` (serial): a partial
+    frame, or a short run of junk that more bytes may extend, waits for the next
+    :meth:`feed`, so a run of line noise is one MalformedFrame however the reads split it;
+    at most about :data:`MAX_FRAME_BYTES` are held.
     """
 
     def __init__(self, stream: bool = False) -> None:
@@ -121,7 +161,7 @@ class MavlinkFramer:
         """The frames and junk runs in ``data`` (after what an earlier feed left, in stream framing)."""
         out: list[bytes | MalformedFrame] = []
         if not self.stream:
-            self._split(bytearray(data), out, final=True)
+            self._split_datagram(data, out)
             return out
         self._buf += data
         used = self._split(self._buf, out, final=False)
@@ -131,15 +171,28 @@ class MavlinkFramer:
     def split(self, datagram: bytes | bytearray) -> list[bytes | MalformedFrame]:
         """The frames and junk runs of one whole datagram, leaving the stream buffer untouched."""
         out: list[bytes | MalformedFrame] = []
-        self._split(bytearray(datagram), out, final=True)
+        self._split_datagram(datagram, out)
         return out
 
+    @classmethod
+    def _split_datagram(cls, datagram: bytes | bytearray | memoryview, out: list[bytes | MalformedFrame]) -> None:
+        if len(datagram) > MAVLINK_MAX_DATAGRAM_BYTES:
+            out.append(ParseLimitExceeded(
+                f"a datagram of {len(datagram)} bytes (limit {MAVLINK_MAX_DATAGRAM_BYTES}) dropped unread",
+                "datagram_bytes"))
+            return
+        cls._split(bytearray(datagram), out, final=True, limited=True)
+
     @staticmethod
-    def _split(buf: bytearray, out: list[bytes | MalformedFrame], final: bool) -> int:
-        """Append the frames and junk of ``buf`` to ``out``; returns how many bytes were used."""
+    def _split(buf: bytearray, out: list[bytes | MalformedFrame], final: bool, limited: bool = False) -> int:
+        """Append the frames and junk of ``buf`` to ``out``; returns how many bytes were used.
+
+        ``limited``: apply the per-datagram frame and false-start budgets.
+        """
         pos = 0
         junk_from = -1
         n = len(buf)
+        frames = false_starts = 0
         while pos < n:
             if buf[pos] != MAGIC_V2 and buf[pos] != MAGIC_V1:
                 if junk_from < 0:
@@ -147,23 +200,35 @@ class MavlinkFramer:
                 m = _MAGIC_RE.search(buf, pos)
                 pos = n if m is None else m.start()
                 continue
+            if limited and (frames >= MAVLINK_MAX_FRAMES_PER_DATAGRAM
+                            or false_starts >= MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM):
+                if junk_from >= 0:
+                    out.append(MalformedFrame(f"{pos - junk_from} bytes that are no valid MAVLink frame"))
+                if frames >= MAVLINK_MAX_FRAMES_PER_DATAGRAM:
+                    what, limit = f"{MAVLINK_MAX_FRAMES_PER_DATAGRAM} frames", "frames"
+                else:
+                    what, limit = f"{MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM} false frame starts", "false_starts"
+                out.append(ParseLimitExceeded(f"{n - pos} bytes after {what} in one datagram dropped", limit))
+                return n
             size = _frame_size(buf, pos)
             if size is None or n - pos < size:
                 if not final:
                     break  # the start of a frame: wait for the rest
                 size = 0  # nothing more will come: a false start, or a frame cut short
-            frame = bytes(buf[pos : pos + size])
-            if size == 0 or not _is_valid(frame):
+            frame = b"" if size == 0 or _header_refused(buf, pos) else bytes(buf[pos : pos + size])
+            if not frame or not _is_valid(frame):
                 # not a frame after all: resynchronise on the next magic byte
                 if junk_from < 0:
                     junk_from = pos
                 pos += 1
+                false_starts += 1
                 continue
             if junk_from >= 0:
                 out.append(MalformedFrame(f"{pos - junk_from} bytes that are no valid MAVLink frame"))
                 junk_from = -1
-            pos += size
             out.append(frame)
+            pos += size
+            frames += 1
         if final:
             start = junk_from if junk_from >= 0 else pos
             if start < n:

@@ -2,24 +2,39 @@
 
 Address forms (``open_link(address, robot_id=3, role="runtime", signing_key=key)``)::
 
-    mavlink:udpin:<host>:<port>            bind and listen; replies go to the last peer heard
-    mavlink:udpout:<host>:<port>           send to host:port; replies arrive on the same socket
+    mavlink:udpin:<host>:<port>            bind and listen; replies go to the pinned peer
+    mavlink:udpout:<host>:<port>           send to host:port; only host:port is heard (connected)
     mavlink:udpbcast:<broadcast addr>:<port>  broadcast to the subnet, listen on the port
     mavlink:mcast:<group>:<port>           IP multicast (loopback on, port shared by processes)
     mavlink:serial:<device>:<baud>         serial port (needs ``pip install pyserial``)
 
-Options: ``robot_id`` (= MAVLink system id; optional only for ``role="bridge"``),
+Options: ``robot_id`` (= MAVLink system id; optional only for ``role="bridge"``, where it
+makes a ``udpin`` bridge link answer only that robot's runtime),
 ``role`` (a :class:`~runtime.messages.Role` or its label: ``runtime``, ``firmware``,
 ``bridge``, ``neighbour``; it decides the component id and what is delivered, see
 :data:`~runtime.links.mavlink_codec.MAVLINK_ROLES`), ``signing_key``
-(32 bytes) or ``signing_key_file``, ``signing_link_id``, ``interface`` (multicast:
-the IPv4 address of the interface to use, default: the kernel's choice),
-``contract``, ``accept`` (receive filter, as every link).
+(32 bytes) or ``signing_key_file`` (private to its owner: ``chmod 600``),
+``signing_link_id`` (default: the lowest id no other link of the process holds),
+``replay_guard`` (the signing replay state, a :class:`~runtime.links.mavlink_signing.ReplayGuard`;
+default: the one every link of this process shares, so a frame accepted on one link is a
+replay on all of them; give each simulated device its own when several share a process),
+``interface`` (multicast: the IPv4 address of the interface to use, default: the kernel's
+choice), ``contract``, ``accept`` (receive filter, as every link).
 
 Each record is sent as one datagram holding all its MAVLink frames (a SensorFrame is
-11 frames), so UDP loses or delivers a record whole.  ``udpin`` learns its peer only
-from datagrams that carried at least one frame that verified (with signing on, a
-correctly signed one), so a rogue sender cannot redirect the replies.
+11 frames), so UDP loses or delivers a record whole.  Peers:
+
+* ``udpout`` connects its socket to host:port, so the kernel drops datagrams from any
+  other address (an ICMP port-unreachable from a peer not yet listening costs nothing).
+* ``udpin`` learns its reply address only from a datagram holding a frame that verified
+  (with signing on, a correctly signed and fresh one) and comes from the peer its role
+  talks to (:meth:`~runtime.links.mavlink_codec.MavlinkCodec.answers_to`: a runtime's
+  firmware, a firmware's or bridge's runtime, another robot's neighbour channel), and
+  pins it: no other address takes it over while the pinned peer keeps talking.  A
+  restarted peer (a new address) re-pins with a frame that would itself have pinned and
+  comes from the same system and component, once the pinned address has sent no such
+  frame for longer than :data:`~runtime.protocol.MAVLINK_PEER_REPIN_SILENCE_S`.  Refused
+  moves are counted in :attr:`MavlinkLink.peer_moves_refused`.
 
 Timeouts the protocol relies on (``docs/protocol_mavlink.md``): the firmware stops its
 wheels when no WheelCommand arrived for 0.5 s; the runtime sends a stop command when no
@@ -47,8 +62,9 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, UnknownNameError
 from runtime.links.base import Link, LinkBusy, LinkClosedError, LinkError, MalformedFrame, RejectedFrame
 from runtime.links.mavlink_codec import CodecCounters, Decoded, MavlinkCodec, SequenceGap
-from runtime.links.mavlink_signing import SigningConfig, load_signing_key
+from runtime.links.mavlink_signing import ReplayGuard, SigningConfig, load_signing_key, process_replay_guard
 from runtime.messages import Record, Role
+from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES, MAVLINK_PEER_REPIN_SILENCE_S
 
 __all__ = ["MavlinkLink", "MavlinkAddress", "parse_mavlink_address", "ADDRESS_FORMS"]
 
@@ -63,7 +79,8 @@ ADDRESS_FORMS = (
     "mavlink:serial:<device>:<baud>",
 )
 _KINDS = ("udpin", "udpout", "udpbcast", "mcast", "serial")
-_MAX_DATAGRAM = 65535
+#: one byte more than a datagram may hold, so a longer one shows as too long (the kernel drops the rest)
+_RECV_BYTES = MAVLINK_MAX_DATAGRAM_BYTES + 1
 _SEND_BACKOFF_S = (0.001, 0.002, 0.004)
 #: datagrams read after a recv deadline before giving up (a flood must not stall the caller)
 _LATE_READS = 64
@@ -71,7 +88,7 @@ _LATE_READS = 64
 _WAIT_SLICE_S = 0.25
 _OPTIONS = (
     "robot_id", "role", "signing_key", "signing_key_file", "signing_link_id", "signing_max_future_s",
-    "interface", "contract", "accept", "clock",
+    "replay_guard", "interface", "contract", "accept", "clock",
 )
 
 
@@ -113,7 +130,10 @@ class MavlinkLink(Link):
     """MAVLink 2 link (see the module docstring for addresses and options).
 
     Extra attributes: :attr:`codec` (its :class:`CodecCounters` in ``codec.counters``),
-    :attr:`peer` (where datagrams go), :attr:`local_address` (the bound UDP address).
+    :attr:`peer` (where datagrams go), :attr:`peer_identity` (udpin: the (system id,
+    component id) the pinned peer speaks as), :attr:`peer_moves_refused` (udpin: datagrams
+    that would have moved the reply address but found the pinned peer alive),
+    :attr:`local_address` (the bound UDP address).
     """
 
     scheme = "mavlink"
@@ -126,8 +146,9 @@ class MavlinkLink(Link):
         role: Role | str = Role.RUNTIME,
         signing_key: bytes | None = None,
         signing_key_file: str | Path | None = None,
-        signing_link_id: int = 0,
+        signing_link_id: int | None = None,
         signing_max_future_s: float = 60.0,
+        replay_guard: ReplayGuard | None = None,
         interface: str | None = None,
         contract: Contract = CONTRACT_V1,
         accept: Callable[[Record], bool] | None = None,
@@ -144,6 +165,8 @@ class MavlinkLink(Link):
         signing = None
         if key is not None:
             signing = SigningConfig(key, link_id=signing_link_id, max_future_s=signing_max_future_s)
+            if replay_guard is None:
+                replay_guard = process_replay_guard()
         kind = self.parsed_address.kind
         self.codec = MavlinkCodec(
             role,
@@ -152,6 +175,7 @@ class MavlinkLink(Link):
             contract=contract,
             framing="stream" if kind == "serial" else "datagram",
             clock=clock,
+            replay_guard=replay_guard,
         )
         self._queue: collections.deque[Decoded] = collections.deque()
         self._send_lock = threading.Lock()
@@ -159,11 +183,18 @@ class MavlinkLink(Link):
         self._sock: socket.socket | None = None
         self._serial: Any = None
         self.peer: tuple[Any, ...] | None = None
+        self.peer_identity: tuple[int, int] | None = None
+        self.peer_moves_refused = 0
+        self._peer_heard_s = -float("inf")
         self.local_address: tuple[Any, ...] | None = None
-        if kind == "serial":
-            self._open_serial()
-        else:
-            self._open_udp(kind, interface)
+        try:
+            if kind == "serial":
+                self._open_serial()
+            else:
+                self._open_udp(kind, interface)
+        except BaseException:
+            self.codec.release()
+            raise
 
     # ---- opening ---------------------------------------------------------------------------
     def _resolve(self, host: str, port: int) -> tuple[int, tuple[Any, ...]]:
@@ -183,6 +214,10 @@ class MavlinkLink(Link):
                 self._bind(sock, sockaddr)
             elif kind == "udpout":
                 self._bind(sock, ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
+                try:
+                    sock.connect(sockaddr)  # the kernel now drops datagrams from any other address
+                except OSError as exc:
+                    raise LinkError(f"{self.address}: cannot reach {addr.host}:{addr.port}: {exc.strerror or exc}") from None
                 self.peer = sockaddr
             elif kind == "udpbcast":
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
@@ -273,6 +308,16 @@ class MavlinkLink(Link):
         """
         self._lose_next += records
 
+    def inject_datagram(self, data: bytes) -> None:
+        """Fault injection: transmit ``data`` as it is, from this link's socket (or serial port), to its peer.
+
+        What a spoofer forging this link's source address puts on the wire: junk, or
+        frames encoded elsewhere (other ids, no or a wrong key).  Counts nothing.
+        """
+        self._check_open()
+        with self._send_lock:
+            self._transmit(bytes(data))
+
     def _transmit(self, data: bytes) -> None:
         if self._serial is not None:
             try:
@@ -283,13 +328,25 @@ class MavlinkLink(Link):
         assert self._sock is not None
         if self.peer is None:
             raise LinkBusy(f"{self.address}: no peer heard yet, nowhere to send")
+        connected = self.parsed_address.kind == "udpout"
+        refused_once = False
         for pause in (*_SEND_BACKOFF_S, None):
             try:
-                self._sock.sendto(data, self.peer)
+                if connected:
+                    self._sock.send(data)
+                else:
+                    self._sock.sendto(data, self.peer)
                 return
             except (BlockingIOError, InterruptedError):
                 pass
             except OSError as exc:
+                if exc.errno == errno.ECONNREFUSED:
+                    # a connected socket reports an earlier datagram's ICMP port-unreachable
+                    # (the peer was not listening yet) instead of sending: send again at once
+                    if refused_once:
+                        raise LinkBusy(f"{self.address}: {self.peer} is not listening (port unreachable)") from None
+                    refused_once = True
+                    continue
                 if exc.errno != errno.ENOBUFS:
                     if self._closed:
                         raise LinkClosedError(f"link {self.address} was closed while sending") from None
@@ -338,7 +395,7 @@ class MavlinkLink(Link):
         if not ready:
             return False
         try:
-            data, source = sock.recvfrom(_MAX_DATAGRAM)
+            data, source = sock.recvfrom(_RECV_BYTES)
         except (BlockingIOError, InterruptedError):
             return True
         except OSError as exc:
@@ -348,10 +405,38 @@ class MavlinkLink(Link):
                 return True  # ICMP port-unreachable from an earlier send: nothing to read
             raise LinkError(f"{self.address}: receive failed: {exc.strerror or exc}") from None
         items = self.codec.feed(data)
-        if self.parsed_address.kind == "udpin" and self.codec.last_feed_verified:
-            self.peer = source  # only a sender whose frames verified may receive our replies
+        if self.parsed_address.kind == "udpin" and self.codec.last_feed_peer is not None:
+            self._learn_peer(source, self.codec.last_feed_peer)
         self._queue.extend(items)
         return True
+
+    def _learn_peer(self, source: tuple[Any, ...], identity: tuple[int, int]) -> None:
+        """udpin: a datagram from ``source`` held a verified frame of the peer we answer, speaking as ``identity``.
+
+        The first such sender is pinned; the pin moves only to a sender of the same identity,
+        and only once the pinned address has been silent (no such frame) for longer than
+        MAVLINK_PEER_REPIN_SILENCE_S (see the module docstring).
+        """
+        now = time.monotonic()
+        if self.peer is None:
+            self.peer, self.peer_identity, self._peer_heard_s = source, identity, now
+            log.debug("%s: peer %s pinned (system %d component %d)", self.address, source, *identity)
+            return
+        if identity != self.peer_identity:
+            self.peer_moves_refused += int(source != self.peer)
+            return
+        if source == self.peer:
+            self._peer_heard_s = now
+            return
+        silent_s = now - self._peer_heard_s
+        if silent_s <= MAVLINK_PEER_REPIN_SILENCE_S:
+            self.peer_moves_refused += 1
+            if self.peer_moves_refused == 1 or self.peer_moves_refused % 100 == 0:
+                log.warning("%s: %s speaks as the peer, which talks from %s: not followed (%d refused so far)",
+                            self.address, source, self.peer, self.peer_moves_refused)
+            return
+        log.info("%s: peer moved from %s to %s after %.1f s of silence", self.address, self.peer, source, silent_s)
+        self.peer, self._peer_heard_s = source, now
 
     def _read_serial(self, timeout_s: float) -> bool:
         ser = self._serial
@@ -380,6 +465,7 @@ class MavlinkLink(Link):
         return -1
 
     def _close(self) -> None:
+        self.codec.release()
         if self._sock is not None:
             self._sock.close()
         if self._serial is not None:

@@ -105,7 +105,9 @@ class Bridge:
             return record.robot_id == robot_id
 
         if self.plan.scheme == "mavlink":
-            return open_link(address, role="bridge", signing_key=self.config.signing_key, accept=from_robot)
+            # robot_id: this link answers (and pins its reply address to) only that robot's runtime
+            return open_link(address, role="bridge", robot_id=robot_id, signing_key=self.config.signing_key,
+                             accept=from_robot)
         return open_link(address, role="bridge", accept=from_robot)
 
     def close(self) -> None:

@@ -6,6 +6,10 @@
 * ``mavlink-mcast``: firmware and runtime of robot 3 plus ``neighbour`` (the runtime of
   robot 4) on one multicast group over the loopback interface.
 
+Each end is a device of its own, so each has its own signing replay state
+(``replay_guard=ReplayGuard()``): ends sharing one process's state would take each
+other's frames for this process's own traffic replayed between its links.
+
 Fault injection: a corrupted frame is a genuine (signed, where signing is on) HEARTBEAT
 of robot 3 with one payload bit flipped, sent from a raw socket; a lost record is one
 the firmware link encodes (using up its header sequence numbers) and does not transmit.
@@ -24,7 +28,7 @@ from typing import Any
 from runtime.links import Link, open_link
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_codec import MavlinkCodec
-from runtime.links.mavlink_signing import SigningConfig
+from runtime.links.mavlink_signing import ReplayGuard, SigningConfig
 from runtime.links.mavlink_link import MavlinkLink
 from runtime.messages import Heartbeat, Role
 from tests.runtime.link_pairs import LinkPair
@@ -75,10 +79,12 @@ def prime_udpin(firmware: MavlinkLink, runtime: MavlinkLink, timeout_s: float = 
 
 
 def make_udp_pair(key: bytes | None) -> MavlinkLinkPair:
-    runtime = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="runtime", signing_key=key)
+    runtime = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="runtime", signing_key=key,
+                        replay_guard=ReplayGuard())
     try:
         port = runtime.local_address[1]
-        firmware = open_link(f"mavlink:udpout:127.0.0.1:{port}", robot_id=ROBOT, role="firmware", signing_key=key)
+        firmware = open_link(f"mavlink:udpout:127.0.0.1:{port}", robot_id=ROBOT, role="firmware", signing_key=key,
+                             replay_guard=ReplayGuard())
     except BaseException:
         runtime.close()
         raise
@@ -109,7 +115,8 @@ def make_mcast_pair(key: bytes | None = None) -> MavlinkLinkPair:
     links: list[MavlinkLink] = []
     try:
         for robot, role in ((ROBOT, "firmware"), (ROBOT, "runtime"), (NEIGHBOUR, "runtime")):
-            links.append(open_link(address, robot_id=robot, role=role, signing_key=key, interface="127.0.0.1"))
+            links.append(open_link(address, robot_id=robot, role=role, signing_key=key, interface="127.0.0.1",
+                                   replay_guard=ReplayGuard()))
     except BaseException:
         for link in links:
             link.close()

@@ -13,7 +13,6 @@ import hashlib
 import io
 import json
 import math
-import socket
 import threading
 import time
 import uuid
@@ -26,11 +25,13 @@ import pytest
 from runtime.contract import CONTRACT_V1, Action, ObservationWindow, build_step_features, readings_from_distances
 from runtime.errors import ConfigError
 from runtime.links import Link, open_link
+from runtime.links.mavlink_signing import ReplayGuard
 from runtime.loop import RobotRuntime, RuntimeConfig
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.support.fakes import FakeClock
 from tests.support.links import LinkRecorder, memory_link
 from tests.support.records import neighbour_state_near, random_sensor_frame
+from tests.support.wire import SpoofedSender
 
 ROBOT = 3
 TAU = CONTRACT_V1.tau_s
@@ -419,9 +420,11 @@ class Bench:
 
 
 def _mavlink_pair(key: bytes | None = None) -> tuple[Link, Link]:
-    bridge = open_link("mavlink:udpin:127.0.0.1:0", role="bridge", signing_key=key)
+    # two devices: each its own signing replay state (one process's links share theirs)
+    bridge = open_link("mavlink:udpin:127.0.0.1:0", role="bridge", signing_key=key, replay_guard=ReplayGuard())
     port = bridge.local_address[1]
-    runtime = open_link(f"mavlink:udpout:127.0.0.1:{port}", robot_id=ROBOT, role="runtime", signing_key=key)
+    runtime = open_link(f"mavlink:udpout:127.0.0.1:{port}", robot_id=ROBOT, role="runtime", signing_key=key,
+                        replay_guard=ReplayGuard())
     return bridge, runtime
 
 
@@ -484,8 +487,8 @@ def test_lockstep_handshake_over_a_real_link_matches_the_contract_and_policy(ben
         for s in relayed:
             bridge.send(s)
         if transport == "mavlink" and t == 1:
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:  # garbage: counted, never a crash
-                raw.sendto(b"\xfd\x09garbage-not-mavlink", bridge.peer)
+            # garbage with the bridge's address (the runtime's socket hears no other): counted, never a crash
+            bridge.inject_datagram(b"\xfd\x09garbage-not-mavlink")
         bridge.send(Heartbeat(ROBOT, t, Role.BRIDGE))
         cmd = bench.expect(WheelCommand)
         quantised = [bridge.quantise(s) for s in relayed]
@@ -534,10 +537,9 @@ def test_signing_unsigned_or_forged_frames_and_markers_are_never_acted_on(bench_
     bench = bench_factory("mavlink", key=KEY, lockstep=True, lockstep_timeout_s=3.0)
     bridge = bench.bridge
     rng = np.random.default_rng(13)
-    port = bridge.peer[1]
-    attackers = [
-        open_link(f"mavlink:udpout:127.0.0.1:{port}", role="bridge"),  # unsigned
-        open_link(f"mavlink:udpout:127.0.0.1:{port}", role="bridge", signing_key=WRONG_KEY),
+    attackers = [  # spoofing the bridge's address, the only one the runtime's socket hears
+        SpoofedSender(bridge),  # unsigned
+        SpoofedSender(bridge, signing_key=WRONG_KEY),
     ]
     try:
         # genuine round 0 works (the test can tell acting from not acting)
@@ -567,9 +569,8 @@ def test_signing_unsigned_or_forged_frames_and_markers_are_never_acted_on(bench_
 
 def test_signing_in_real_time_unsigned_frames_only_ever_get_the_failsafe_stop(bench_factory):
     bench = bench_factory("mavlink", key=KEY)
-    port = bench.bridge.peer[1]
     rng = np.random.default_rng(14)
-    with open_link(f"mavlink:udpout:127.0.0.1:{port}", role="bridge") as attacker:
+    with SpoofedSender(bench.bridge) as attacker:  # unsigned, with the bridge's address
         deadline = time.monotonic() + 0.8
         seen: list[WheelCommand] = []
         t = 0

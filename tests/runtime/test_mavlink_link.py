@@ -16,6 +16,7 @@ import socket
 import struct
 import sys
 import threading
+import time
 import types
 from pathlib import Path
 from typing import Any
@@ -34,11 +35,12 @@ from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap
 from runtime.links.mavlink_mapping import COMPONENT_FIRMWARE, COMPONENT_RUNTIME, WHEEL_COMMAND_TYPE_MASK
 from runtime.links.mavlink_framer import parse_message
+from runtime.links.mavlink_signing import ReplayGuard, SigningConfig
 from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
 from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.runtime.link_pairs_mavlink import make_udp_pair
 from tests.support.network import free_udp_port
-from tests.support.wire import split_mavlink_frames
+from tests.support.wire import build_mavlink_frame, split_mavlink_frames
 
 ROBOT = 3
 INF = math.inf
@@ -504,3 +506,177 @@ def test_serial_links_reassemble_frames_split_across_reads_and_skip_line_noise(m
                 os.close(fd)
             except OSError as exc:
                 assert exc.errno == errno.EBADF
+
+
+# ---- peers: udpout hears only its peer, udpin pins the peer it answers ------------------------------
+def _raw_send(datagram: bytes, target: tuple) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.sendto(datagram, target)
+
+
+def test_udpout_hears_only_its_peer_address() -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+        peer.bind(("127.0.0.1", 0))
+        link = open_link(f"mavlink:udpout:127.0.0.1:{peer.getsockname()[1]}", robot_id=ROBOT, role="runtime")
+        try:
+            firmware = MavlinkCodec("firmware", ROBOT)
+            _raw_send(firmware.encode(SENSOR), link.local_address)  # a rogue: another address
+            assert link.recv(0.3) is None
+            assert link.stats.as_dict() == {k: 0 for k in link.stats.as_dict()}, "the kernel dropped it unread"
+            peer.sendto(firmware.encode(SENSOR), link.local_address)
+            assert link.recv(2.0) == firmware.quantise(SENSOR)
+        finally:
+            link.close()
+
+
+def test_udpout_to_a_peer_not_listening_yet_loses_nothing_once_it_listens() -> None:
+    port = free_udp_port()
+    link = open_link(f"mavlink:udpout:127.0.0.1:{port}", robot_id=ROBOT, role="runtime")
+    try:
+        link.send(Heartbeat(ROBOT, 1, Role.RUNTIME))  # nobody there: an ICMP port-unreachable comes back
+        assert link.recv(0.1) is None  # ... and is no error
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as peer:
+            peer.bind(("127.0.0.1", port))
+            peer.settimeout(2.0)
+            link.send(Heartbeat(ROBOT, 2, Role.RUNTIME))  # the pending refusal must not swallow it
+            assert MavlinkCodec("firmware", ROBOT).decode(peer.recv(4096)) == Heartbeat(ROBOT, 2, Role.RUNTIME)
+        assert link.stats.sent == 2 and link.stats.dropped == 0
+    finally:
+        link.close()
+
+
+def test_udpin_does_not_follow_another_address_while_its_peer_talks(udp) -> None:
+    genuine = udp.runtime.peer
+    rogue = MavlinkCodec("firmware", ROBOT)  # a valid frame with the robot's id and the firmware's component
+    for seq in range(3):
+        _raw_send(rogue.encode(Heartbeat(ROBOT, seq, Role.FIRMWARE)), udp.runtime.local_address)
+        udp.firmware.send(Heartbeat(ROBOT, 100 + seq, Role.FIRMWARE))  # the pinned peer keeps talking
+        while udp.runtime.recv(0.2) is not None:
+            pass
+    assert udp.runtime.peer == genuine
+    assert udp.runtime.peer_moves_refused == 3
+    udp.runtime.send(WheelCommand(ROBOT, 1, 0.04, 0.0, action=1))
+    assert udp.firmware.recv(2.0) == udp.runtime.quantise(WheelCommand(ROBOT, 1, 0.04, 0.0, action=1))
+
+
+@pytest.mark.parametrize(
+    ("role", "robot_id", "pins", "does_not_pin"),
+    [
+        ("runtime", ROBOT, [(ROBOT, 1)], [(ROBOT, 191), (ROBOT, 192), (ROBOT, 240), (4, 1)]),
+        ("firmware", ROBOT, [(ROBOT, 191)], [(ROBOT, 1), (ROBOT, 192), (ROBOT, 240), (4, 191)]),
+        ("bridge", ROBOT, [(ROBOT, 191)], [(ROBOT, 192), (ROBOT, 1), (4, 191), (ROBOT, 190)]),
+        ("bridge", None, [(ROBOT, 191), (4, 191)], [(ROBOT, 192), (ROBOT, 1), (ROBOT, 240)]),
+        ("neighbour", ROBOT, [(4, 192)], [(ROBOT, 192), (4, 191), (4, 1)]),
+    ],
+)
+def test_udpin_learns_its_reply_address_only_from_the_peer_its_role_talks_to(role, robot_id, pins, does_not_pin) -> None:
+    for sysid, compid in pins + does_not_pin:
+        link = open_link("mavlink:udpin:127.0.0.1:0", robot_id=robot_id, role=role)
+        try:
+            # SYSTEM_TIME: no record, so only the peer rule decides
+            _raw_send(build_mavlink_frame(dialect.MAVLINK_MSG_ID_SYSTEM_TIME, bytes(12), sysid, compid), link.local_address)
+            link.recv(0.2)
+            assert (link.peer is not None) == ((sysid, compid) in pins), (role, robot_id, sysid, compid)
+        finally:
+            link.close()
+
+
+def test_a_restarted_peer_re_pins_only_after_the_pinned_one_fell_silent(udp, monkeypatch) -> None:
+    from runtime.links import mavlink_link
+
+    monkeypatch.setattr(mavlink_link, "MAVLINK_PEER_REPIN_SILENCE_S", 0.3)  # the rule, on a short clock
+    genuine = udp.runtime.peer
+    restarted = open_link(f"mavlink:udpout:127.0.0.1:{udp.runtime.local_address[1]}", robot_id=ROBOT, role="firmware")
+    other = MavlinkCodec("firmware", 4)  # another robot's firmware: never this link's peer
+    try:
+        udp.firmware.send(Heartbeat(ROBOT, 1, Role.FIRMWARE))
+        restarted.send(Heartbeat(ROBOT, 1, Role.FIRMWARE))  # the pinned peer spoke just now
+        while udp.runtime.recv(0.1) is not None:
+            pass
+        assert udp.runtime.peer == genuine and udp.runtime.peer_moves_refused == 1
+        time.sleep(0.4)  # the pinned peer stays silent longer than the re-pin time
+        _raw_send(other.encode(Heartbeat(4, 1, Role.FIRMWARE)), udp.runtime.local_address)
+        udp.runtime.recv(0.1)
+        assert udp.runtime.peer == genuine, "a frame that would not pin does not re-pin either"
+        restarted.send(Heartbeat(ROBOT, 2, Role.FIRMWARE))
+        while udp.runtime.recv(0.1) is not None:
+            pass
+        assert udp.runtime.peer == restarted.local_address, "the restarted peer took the pin over"
+        udp.runtime.send(Heartbeat(ROBOT, 3, Role.RUNTIME))
+        assert restarted.recv(2.0) == Heartbeat(ROBOT, 3, Role.RUNTIME)
+    finally:
+        restarted.close()
+
+
+def test_with_signing_a_replayed_neighbour_state_does_not_move_a_bridge_links_reply_address() -> None:
+    """The frames of a robot's neighbour channel, heard on the radio, replayed to the bridge's port for that robot."""
+    key = bytes(range(32))
+    bridge = open_link("mavlink:udpin:127.0.0.1:0", role="bridge", robot_id=ROBOT, signing_key=key,
+                       replay_guard=ReplayGuard())
+    runtime = open_link(f"mavlink:udpout:127.0.0.1:{bridge.local_address[1]}", robot_id=ROBOT, role="runtime",
+                        signing_key=key, replay_guard=ReplayGuard())
+    radio = MavlinkCodec("neighbour", ROBOT, signing=SigningConfig(key))  # the robot's neighbour channel
+    try:
+        captured = radio.encode(NeighbourState(ROBOT, 1, 1.0, (0.0, 0.0, 0.0), (INF,) * 8))
+        _raw_send(captured, bridge.local_address)  # before the runtime spoke: it must not pin either
+        assert bridge.recv(0.3) is not None and bridge.peer is None
+        runtime.send(Heartbeat(ROBOT, 1, Role.RUNTIME))
+        assert bridge.recv(2.0) == Heartbeat(ROBOT, 1, Role.RUNTIME)
+        pinned = bridge.peer
+        _raw_send(radio.encode(NeighbourState(ROBOT, 2, 1.2, (0.0, 0.0, 0.0), (INF,) * 8)), bridge.local_address)
+        bridge.recv(0.3)
+        assert bridge.peer == pinned and bridge.peer_identity == (ROBOT, COMPONENT_RUNTIME)
+    finally:
+        runtime.close()
+        bridge.close()
+
+
+# ---- parse limits: no datagram costs more than a few valid frames ------------------------------------
+def test_a_datagram_over_the_size_limit_is_dropped_unread_and_counted() -> None:
+    from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES
+
+    runtime = MavlinkCodec("runtime", ROBOT)
+    firmware = MavlinkCodec("firmware", ROBOT)
+    valid = firmware.encode(Heartbeat(ROBOT, 1, Role.FIRMWARE))
+    padded = valid + bytes(MAVLINK_MAX_DATAGRAM_BYTES + 1 - len(valid))
+    items = runtime.feed(padded)
+    assert len(items) == 1 and isinstance(items[0], MalformedFrame) and "dropped unread" in str(items[0])
+    assert runtime.counters.oversize == 1
+    assert runtime.feed(valid + bytes(MAVLINK_MAX_DATAGRAM_BYTES - len(valid)))[0] == Heartbeat(ROBOT, 1, Role.FIRMWARE)
+
+
+def test_a_datagram_stops_parsing_at_the_frame_and_false_start_budgets() -> None:
+    from runtime.protocol import MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM, MAVLINK_MAX_FRAMES_PER_DATAGRAM
+
+    firmware, runtime = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT)
+    many = b"".join(firmware.encode(Heartbeat(ROBOT, k, Role.FIRMWARE)) for k in range(MAVLINK_MAX_FRAMES_PER_DATAGRAM + 4))
+    items = runtime.feed(many)
+    assert [i.seq for i in items if isinstance(i, Heartbeat)] == list(range(MAVLINK_MAX_FRAMES_PER_DATAGRAM))
+    assert isinstance(items[-1], MalformedFrame) and runtime.counters.over_budget == 1
+    flood = runtime.feed(b"\xfd" * 1400)
+    assert all(isinstance(i, MalformedFrame) for i in flood) and len(flood) <= 2
+    assert runtime.counters.over_budget == 2
+    # a few false starts are resynchronised over, as before: the frame behind them is found
+    junk = b"\xfd\x01\x00" * (MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM - 1)
+    assert runtime.feed(junk + firmware.encode(Heartbeat(ROBOT, 99, Role.FIRMWARE)))[-1] == Heartbeat(ROBOT, 99, Role.FIRMWARE)
+
+
+def test_the_worst_datagram_costs_no_more_than_a_few_valid_sensor_frames() -> None:
+    """Parse time, best of many runs so load on the machine cannot fake a pass or a failure."""
+    firmware, runtime = MavlinkCodec("firmware", ROBOT), MavlinkCodec("runtime", ROBOT)
+    frames = iter([firmware.encode(SensorFrame(ROBOT, k, k * 0.2, (0.1,) * 8, (0.0, 0.0, 0.0))) for k in range(50)])
+
+    def best_s(data) -> float:
+        times = []
+        for _ in range(50):
+            chunk = data() if callable(data) else data
+            t0 = time.perf_counter()
+            runtime.feed(chunk)
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    valid = best_s(lambda: next(frames))
+    false_starts = bytes(b for _ in range(130) for b in build_mavlink_frame(0, bytes(1), ROBOT, 1)[:-2] + b"\x00\x00")
+    for name, hostile in (("65 KB of 0xFD", b"\xfd" * 65507), ("1472 bytes of 0xFD", b"\xfd" * 1472),
+                          ("bad-CRC frames", false_starts[:1472])):
+        assert best_s(hostile) < 3 * valid, name

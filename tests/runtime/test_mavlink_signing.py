@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import random
 import signal
 import socket
@@ -25,14 +26,23 @@ from runtime.links import RejectedFrame, open_link
 from runtime.links.base import MalformedFrame
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap
-from runtime.links.mavlink_signing import SigningConfig, load_signing_key, signing_timestamp
+from runtime.links.mavlink_signing import (
+    ReplayGuard,
+    SigningConfig,
+    load_signing_key,
+    process_replay_guard,
+    signing_timestamp,
+)
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
 from tests.runtime.link_pairs_mavlink import TEST_KEY, make_udp_pair
+from tests.support.keys import write_key_file
 from tests.support.wire import build_mavlink_frame
 
 ROBOT = 3
 WRONG_KEY = hashlib.sha256(b"not the swarm key").digest()
 YEAR_S = 365 * 24 * 3600.0
+#: where a signed frame's link id sits, counted from its end (link id, 6 timestamp, 6 signature bytes)
+SIGNATURE_LINK_ID_OFFSET = 13
 
 
 def heartbeat(seq: int) -> Heartbeat:
@@ -152,10 +162,8 @@ def test_outgoing_timestamps_strictly_increase_even_when_the_clock_steps_back() 
 
 
 def test_signing_keys_load_from_bytes_or_files(tmp_path) -> None:
-    raw = tmp_path / "key.bin"
-    raw.write_bytes(TEST_KEY)
-    hexed = tmp_path / "key.hex"
-    hexed.write_text(TEST_KEY.hex() + "\n")
+    raw = write_key_file(tmp_path / "key.bin", TEST_KEY)
+    hexed = write_key_file(tmp_path / "key.hex", TEST_KEY, hex_digits=True)
     assert load_signing_key(signing_key_file=raw) == TEST_KEY == load_signing_key(signing_key_file=hexed)
     assert load_signing_key(TEST_KEY) == TEST_KEY and load_signing_key() is None
     with pytest.raises(ConfigError, match="32 bytes; got 5 bytes"):
@@ -164,6 +172,105 @@ def test_signing_keys_load_from_bytes_or_files(tmp_path) -> None:
         load_signing_key(TEST_KEY, raw)
     with pytest.raises(ConfigError, match="cannot read"):
         open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, signing_key_file=tmp_path / "missing")
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604, 0o620])
+def test_a_key_file_other_users_may_read_or_replace_is_refused_with_the_fix(tmp_path, mode) -> None:
+    if os.name != "posix":
+        pytest.skip("POSIX file modes")
+    key_file = write_key_file(tmp_path / "swarm.key", TEST_KEY, mode=mode)
+    with pytest.raises(ConfigError) as info:
+        load_signing_key(signing_key_file=key_file)
+    message = str(info.value)
+    assert str(key_file) in message and f"chmod 600 {key_file}" in message and "\n" not in message
+    with pytest.raises(ConfigError, match="chmod 600"):
+        open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, signing_key_file=key_file)
+    os.chmod(key_file, 0o600)
+    assert load_signing_key(signing_key_file=key_file) == TEST_KEY
+    os.chmod(key_file, 0o400)
+    assert load_signing_key(signing_key_file=key_file) == TEST_KEY
+
+
+# ---- one replay state per process ----------------------------------------------------------------
+def test_the_links_of_a_process_each_sign_with_a_link_id_of_their_own() -> None:
+    guard = ReplayGuard()
+    a = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="runtime", signing_key=TEST_KEY, replay_guard=guard)
+    b = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="neighbour", signing_key=TEST_KEY, replay_guard=guard)
+    try:
+        assert (a.codec.signing_link_id, b.codec.signing_link_id) == (0, 1)
+        with pytest.raises(ConfigError, match="link id 1 is already used"):
+            open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, signing_key=TEST_KEY, signing_link_id=1,
+                      replay_guard=guard)
+        wire = b.codec.encode(NeighbourState(ROBOT, 1, 1.0, (0.0, 0.0, 0.0), (0.2,) * 8))
+        assert wire[-SIGNATURE_LINK_ID_OFFSET] == 1
+    finally:
+        a.close()
+        b.close()
+    c = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, signing_key=TEST_KEY, replay_guard=guard)
+    try:
+        assert c.codec.signing_link_id == 0, "a closed link's id is free again"
+    finally:
+        c.close()
+
+
+def test_a_frame_accepted_on_one_link_is_a_replay_on_every_other_link_of_the_process() -> None:
+    guard = ReplayGuard()
+    firmware_link = MavlinkCodec("runtime", ROBOT, signing=SigningConfig(TEST_KEY), replay_guard=guard)
+    neighbour_link = MavlinkCodec("neighbour", ROBOT, signing=SigningConfig(TEST_KEY), replay_guard=guard)
+    elsewhere = MavlinkCodec("neighbour", 4, signing=SigningConfig(TEST_KEY))  # robot 4's neighbour channel
+    heard = elsewhere.encode(NeighbourState(4, 7, 1.4, (0.5, 0.5, 0.0), (0.2,) * 8))
+    assert neighbour_link.decode(heard) == NeighbourState(4, 7, 1.4, (0.5, 0.5, 0.0), (0.2,) * 8)
+    with pytest.raises(RejectedFrame, match="replayed"):
+        firmware_link.decode(heard)  # per-link replay state would take it for a new stream
+    # the control: a link of another process (its own guard) has never seen the stream and takes it
+    other_process = MavlinkCodec("runtime", ROBOT, signing=SigningConfig(TEST_KEY))
+    assert other_process.decode(heard) is not None
+
+
+def test_a_frame_one_link_signed_replayed_into_another_link_of_the_process_is_refused() -> None:
+    guard = ReplayGuard()
+    neighbour_link = MavlinkCodec("neighbour", ROBOT, signing=SigningConfig(TEST_KEY), replay_guard=guard)
+    firmware_link = MavlinkCodec("runtime", ROBOT, signing=SigningConfig(TEST_KEY), replay_guard=guard)
+    ours = neighbour_link.encode(NeighbourState(ROBOT, 1, 1.0, (0.0, 0.0, 0.0), (0.2,) * 8))
+    with pytest.raises(RejectedFrame, match="signed by another link of this process"):
+        firmware_link.decode(ours)
+    assert neighbour_link.feed(ours) == [] and neighbour_link.counters.echoes == 1, "heard back on its own link: an echo"
+    # and a bridge's replayed own frames likewise, whatever the link they are replayed into
+    bridge_a = MavlinkCodec("bridge", ROBOT, signing=SigningConfig(TEST_KEY), replay_guard=guard)
+    bridge_b = MavlinkCodec("bridge", 4, signing=SigningConfig(TEST_KEY), replay_guard=guard)
+    with pytest.raises(RejectedFrame, match="another link"):
+        bridge_b.decode(bridge_a.encode(SensorFrame(ROBOT, 1, 0.2, (0.1,) * 8, (0.0, 0.0, 0.0))))
+
+
+def test_the_shared_state_keeps_a_forged_far_future_frame_from_locking_any_link_out() -> None:
+    guard = ReplayGuard()
+    links = [MavlinkCodec("runtime", ROBOT, signing=SigningConfig(TEST_KEY), replay_guard=guard),
+             MavlinkCodec("neighbour", 5, signing=SigningConfig(TEST_KEY), replay_guard=guard)]
+    forged = firmware_codec(WRONG_KEY, clock_offset_s=YEAR_S).encode(heartbeat(666))
+    genuine_far = firmware_codec(TEST_KEY, clock_offset_s=120.0).encode(heartbeat(667))
+    sender = firmware_codec(TEST_KEY)
+    for link in links:
+        for bad in (forged, genuine_far):
+            with pytest.raises(RejectedFrame):
+                link.decode(bad)
+    assert links[0].decode(sender.encode(heartbeat(1))) == heartbeat(1)
+    assert links[1].decode(sender.encode(heartbeat(2))) == heartbeat(2)
+
+
+def test_links_opened_without_a_guard_share_the_process_one() -> None:
+    a = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="runtime", signing_key=TEST_KEY)
+    b = open_link("mavlink:udpin:127.0.0.1:0", robot_id=ROBOT, role="neighbour", signing_key=TEST_KEY)
+    try:
+        assert a.codec.signing_link_id != b.codec.signing_link_id
+        heard = MavlinkCodec("neighbour", 4, signing=SigningConfig(TEST_KEY)).encode(
+            NeighbourState(4, 1, 1.0, (0.0, 0.0, 0.0), (0.2,) * 8))
+        assert b.codec.decode(heard) is not None
+        with pytest.raises(RejectedFrame, match="replayed"):
+            a.codec.decode(heard)
+        assert process_replay_guard() is process_replay_guard()
+    finally:
+        a.close()
+        b.close()
 
 
 # ---- fuzz: only MalformedFrame / RejectedFrame ever come out -------------------------------------

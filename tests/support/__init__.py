@@ -11,6 +11,7 @@ Modules (everything is also importable from ``tests.support`` itself):
 * :mod:`tests.support.records`    record builders on the wire grids: :func:`random_sensor_frame`,
   :func:`neighbour_state_near`, :func:`sensor_frame`, :func:`on_reading_grid`, :func:`as_float32`;
 * :mod:`tests.support.wire`       :func:`split_mavlink_frames`;
+* :mod:`tests.support.keys`       :func:`write_key_file`: signing key files, private (0600) as required;
 * :mod:`tests.support.logs`       :func:`read_jsonl` / :func:`parse_jsonl` for tick logs;
 * :mod:`tests.support.processes`  :class:`Processes` a test starts and the leak check
   (:func:`tagged_processes`, :func:`assert_nothing_left_behind`);
@@ -22,6 +23,7 @@ Nothing here imports torch, pybullet or the simulator at import time.
 """
 
 from tests.support.fakes import FakeClock
+from tests.support.keys import PRIVATE_FILE_MODE, write_key_file
 from tests.support.links import LinkRecorder, memory_link
 from tests.support.logs import parse_jsonl, read_jsonl
 from tests.support.network import ANY_INTERFACE, LOOPBACK, free_udp_port, udp_port_is_free
@@ -47,6 +49,8 @@ from tests.support.wire import split_mavlink_frames
 
 __all__ = [
     "FakeClock",
+    "PRIVATE_FILE_MODE",
+    "write_key_file",
     "LinkRecorder",
     "memory_link",
     "parse_jsonl",

@@ -1,4 +1,4 @@
-"""Bytes on the wire: MAVLink 2 datagrams split into their frames, and hand-built frames for fuzzing."""
+"""Bytes on the wire: MAVLink 2 datagrams split into their frames, hand-built frames for fuzzing, and a spoofer."""
 
 from __future__ import annotations
 
@@ -7,9 +7,12 @@ import struct
 import time
 
 from runtime.links.dialect import swarm as dialect
-from runtime.links.mavlink_signing import signing_timestamp
+from runtime.links.mavlink_codec import MavlinkCodec
+from runtime.links.mavlink_link import MavlinkLink
+from runtime.links.mavlink_signing import SigningConfig, signing_timestamp
+from runtime.messages import Record, Role
 
-__all__ = ["split_mavlink_frames", "build_mavlink_frame"]
+__all__ = ["split_mavlink_frames", "build_mavlink_frame", "SpoofedSender"]
 
 _HEADER_BYTES = 10
 _CRC_BYTES = 2
@@ -44,3 +47,30 @@ def build_mavlink_frame(msgid: int, payload: bytes, sysid: int, compid: int, key
         frame += bytes((0,)) + signing_timestamp(time.time()).to_bytes(6, "little")
         frame += hashlib.sha256(key + frame).digest()[:6]
     return frame
+
+
+class SpoofedSender:
+    """Records a rogue sends with the source address of ``link`` (a genuine end), as a spoofer on the wire would.
+
+    The rogue encodes with a codec of its own (``role``, ``robot_id``, ``signing_key``: none,
+    or one that is not the swarm's) and ``link`` transmits the bytes unchanged
+    (:meth:`MavlinkLink.inject_datagram`), so they pass a connected socket's address
+    filter and reach the signature check.  ``close`` does nothing: the link is not its own.
+    """
+
+    def __init__(self, link: MavlinkLink, role: Role | str = Role.BRIDGE, robot_id: int | None = None, *,
+                 signing_key: bytes | None = None) -> None:
+        self.link = link
+        self.codec = MavlinkCodec(role, robot_id, signing=None if signing_key is None else SigningConfig(signing_key))
+
+    def send(self, record: Record) -> None:
+        self.link.inject_datagram(self.codec.encode(record))
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> "SpoofedSender":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
