@@ -26,7 +26,7 @@ Quantisation (what :func:`quantise` returns, applied on the wire):
 * ``time_s``: float64, exact.
 * WheelCommand: ``linear_mps`` as int16 in 0.1 mm/s, ``angular_radps`` as int16 in
   mrad/s, so the contract's action table (40 mm/s, 1 rad/s) is carried exactly.
-* ``seq``, ids, ``status``, ``pose_valid``, ``action``, heartbeat ``role``: exact.
+* ``seq``, ids, ``status``, ``pose_valid``, ``action``, heartbeat ``role`` and ``instance``: exact.
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ _HEARTBEAT_ROLE = {t: r for r, t in _HEARTBEAT_TYPE.items()}
 _SENSOR = struct.Struct("<BId8H3fB")  # lseq, seq, time_s, readings, pose, flags
 _NEIGHBOUR = struct.Struct("<BId3f8H")  # lseq, seq, time_s, pose, readings
 _WHEEL = struct.Struct("<BIhhb")  # lseq, seq, linear 0.1 mm/s, angular mrad/s, action
-_HEART = struct.Struct("<BIB")  # lseq, seq, status
+_HEART = struct.Struct("<BIBI")  # lseq, seq, status, instance (12 bytes with the CRC: two classic frames)
 _CRC = struct.Struct("<H")
 _F32 = struct.Struct("<f")
 _U32 = struct.Struct("<I")
@@ -299,7 +299,7 @@ def encode_body(record: Record, link_seq: int, header: CanHeader, contract: Cont
             record.action,
         )
     elif isinstance(record, Heartbeat):
-        payload = _HEART.pack(lseq, record.seq, int(record.status))
+        payload = _HEART.pack(lseq, record.seq, int(record.status), record.instance)
     else:
         raise TypeError(f"not a link record: {type(record).__name__}")
     return payload + _CRC.pack(_crc(header, payload))
@@ -352,7 +352,8 @@ def decode_body(header: CanHeader, body: bytes, contract: Contract = CONTRACT_V1
             )
         else:
             f = _HEART.unpack(payload)
-            record = Heartbeat(robot_id=header.source, seq=f[1], role=_HEARTBEAT_ROLE[kind], status=f[2])
+            record = Heartbeat(robot_id=header.source, seq=f[1], role=_HEARTBEAT_ROLE[kind], status=f[2],
+                               instance=f[3])
     except MessageError as exc:
         raise MalformedFrame(f"{kind.name} from robot {header.source}: {exc}") from None
     return record, f[0]

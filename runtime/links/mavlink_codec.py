@@ -360,7 +360,7 @@ class MavlinkCodec:
         """The record of a one-message record; None for a HEARTBEAT that is no role of ours."""
         msg = parse_message(frame)
         if msgid == dialect.MAVLINK_MSG_ID_HEARTBEAT:
-            return self.mapper.heartbeat(msg, sysid)
+            return self.mapper.heartbeat(msg, sysid, frame)
         if msgid == dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             if self.role is Role.FIRMWARE:
                 self._check_command_destination(msg)

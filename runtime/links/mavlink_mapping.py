@@ -3,7 +3,8 @@
 =================  ==========================================================================
 record             MAVLink 2 messages (swarm dialect = common.xml + SWARM_* messages)
 =================  ==========================================================================
-Heartbeat          HEARTBEAT (type = the sender's role, custom_mode = record seq)
+Heartbeat          HEARTBEAT (type = the sender's role, custom_mode = record seq,
+                   instance in 4 bytes after the standard payload)
 SensorFrame        8 x DISTANCE_SENSOR (id 0..7, cm), LOCAL_POSITION_NED (x, y),
                    ATTITUDE (yaw), then SWARM_SENSOR_FRAME (end marker: seq, status, parts)
 WheelCommand       SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_BODY_FRD, vx and yaw_rate
@@ -19,13 +20,18 @@ gathered by :mod:`runtime.links.mavlink_assembly` before :meth:`MavlinkMapper.se
 Departures from plain MAVLink practice, all documented in the protocol page: the action
 index and the 32-bit record seq of a WheelCommand ride in the position fields of
 SET_POSITION_TARGET_LOCAL_NED that its type_mask marks as ignored; HEARTBEAT's
-custom_mode carries the record seq.
+custom_mode carries the record seq, and the Heartbeat's instance nonce rides in four bytes
+after HEARTBEAT's nine (:class:`HeartbeatWithInstance`): where a MAVLink 2 extension field
+would be, so a ground station's parser, which reads a message's known length and ignores
+what follows, sees a standard HEARTBEAT.  A Heartbeat without an instance (0) packs to
+exactly the bytes of a standard HEARTBEAT (MAVLink 2 drops trailing zero bytes).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import struct
 import time
 from collections.abc import Callable
 from typing import Any
@@ -56,6 +62,8 @@ __all__ = [
     "COMPONENT_TESTER",
     "ROLE_COMPONENT",
     "WHEEL_COMMAND_TYPE_MASK",
+    "HeartbeatWithInstance",
+    "heartbeat_instance",
     "MavlinkMapper",
 ]
 
@@ -86,6 +94,35 @@ _HEARTBEAT_TYPE = {
     Role.BRIDGE: dialect.MAV_TYPE_GCS,
 }
 _HEARTBEAT_ROLE = {v: k for k, v in _HEARTBEAT_TYPE.items()}
+#: the Heartbeat's instance nonce: uint32 little-endian right after HEARTBEAT's standard payload
+_INSTANCE = struct.Struct("<I")
+_HEARTBEAT_PAYLOAD_BYTES = dialect.MAVLink_heartbeat_message.unpacker.size  # 9
+_MAVLINK2_HEADER_BYTES = 10
+
+
+class HeartbeatWithInstance(dialect.MAVLink_heartbeat_message):
+    """HEARTBEAT plus the sender's instance nonce in the four payload bytes after the standard nine.
+
+    Same message id and CRC_EXTRA (the CRC covers whatever payload is sent), so every
+    MAVLink 2 receiver accepts the frame; those that know only the standard fields read
+    them and ignore the rest, as they do with extension fields they do not know.
+    """
+
+    def __init__(self, instance: int, **fields: int) -> None:
+        super().__init__(**fields)
+        self.instance = instance
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        standard = self.unpacker.pack(self.custom_mode, self.type, self.autopilot, self.base_mode,
+                                      self.system_status, self.mavlink_version)
+        return self._pack(mav, self.crc_extra, standard + _INSTANCE.pack(self.instance), force_mavlink1=force_mavlink1)
+
+
+def heartbeat_instance(frame: bytes) -> int:
+    """The instance nonce in a MAVLink 2 HEARTBEAT frame: 0 when its payload ends at (or before) the standard fields."""
+    payload = frame[_MAVLINK2_HEADER_BYTES : _MAVLINK2_HEADER_BYTES + frame[1]]
+    extra = bytes(payload[_HEARTBEAT_PAYLOAD_BYTES : _HEARTBEAT_PAYLOAD_BYTES + _INSTANCE.size])
+    return _INSTANCE.unpack(extra.ljust(_INSTANCE.size, b"\x00"))[0]  # trailing zero bytes were dropped
 _STATUS_STATE = {
     RobotStatus.OK: dialect.MAV_STATE_ACTIVE,
     RobotStatus.STOPPED_BY_TIMEOUT: dialect.MAV_STATE_CRITICAL,
@@ -247,7 +284,8 @@ class MavlinkMapper:
         )
 
     def _heartbeat_message(self, hb: Heartbeat) -> Any:
-        return dialect.MAVLink_heartbeat_message(
+        return HeartbeatWithInstance(
+            hb.instance,
             type=_HEARTBEAT_TYPE[hb.role],
             autopilot=dialect.MAV_AUTOPILOT_GENERIC if hb.role is Role.FIRMWARE else dialect.MAV_AUTOPILOT_INVALID,
             base_mode=dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
@@ -258,15 +296,16 @@ class MavlinkMapper:
 
     # ---- messages -> records ---------------------------------------------------------------
     # Each raises MalformedFrame (or MessageError, from the record) for fields no record can have.
-    def heartbeat(self, msg: Any, system_id: int) -> Heartbeat | None:
-        """The Heartbeat of a HEARTBEAT; None when its type is no role of ours (another kind of vehicle)."""
+    def heartbeat(self, msg: Any, system_id: int, frame: bytes = b"") -> Heartbeat | None:
+        """The Heartbeat of a HEARTBEAT (``frame``: its bytes, for the instance); None for another kind of vehicle."""
         role = _HEARTBEAT_ROLE.get(msg.type)
         if role is None:
             return None
         status = _STATE_STATUS.get(msg.system_status)
         if status is None:
             raise MalformedFrame(f"HEARTBEAT.system_status {msg.system_status} is no MAV_STATE")
-        return Heartbeat(robot_id=system_id, seq=msg.custom_mode, role=role, status=status)
+        instance = heartbeat_instance(frame) if frame else 0
+        return Heartbeat(robot_id=system_id, seq=msg.custom_mode, role=role, status=status, instance=instance)
 
     def wheel_command(self, msg: Any, system_id: int, robot_id: int | None) -> WheelCommand:
         """The WheelCommand of a SET_POSITION_TARGET_LOCAL_NED.

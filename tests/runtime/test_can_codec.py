@@ -138,14 +138,18 @@ def test_crc_catches_every_single_bit_flip_in_a_body(record) -> None:
 
 @pytest.mark.parametrize("record", records()[6:9], ids=["firmware", "runtime", "bridge"])
 def test_no_single_bit_flip_in_an_identifier_yields_a_record(record) -> None:
-    (frame,) = codec.encode(record, 9)
+    frames = codec.encode(record, 9)  # a heartbeat's two classic frames, each with the flipped identifier
     for bit in range(29):
         reassembler = Reassembler(timeout_s=0.25)
-        try:
-            assert reassembler.push(frame.can_id ^ (1 << bit), frame.data, 0.0) is None, f"bit {bit}"
-        except MalformedFrame:
+        malformed = False
+        for frame in frames:
+            try:
+                assert reassembler.push(frame.can_id ^ (1 << bit), frame.data, 0.0) is None, f"bit {bit}"
+            except MalformedFrame:
+                malformed = True
+        if malformed:
             continue
-        # taken for the first frame of a longer record: it never completes and is counted
+        # taken for the first frames of a longer record: it never completes and is counted
         reassembler.expire(1.0)
         assert reassembler.take_incomplete() == 1, f"bit {bit}"
 
