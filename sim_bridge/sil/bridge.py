@@ -41,7 +41,7 @@ import numpy as np
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
 from runtime.links import Link, open_link
-from runtime.messages import NeighbourState, Record, RobotStatus, WheelCommand
+from runtime.messages import Heartbeat, NeighbourState, Record, RobotStatus, Role, WheelCommand
 from sim_bridge.sil.config import BridgeConfig, LinkPlan, link_plan
 from sim_bridge.sil.firmware import CommandSnap, FirmwareEmulator, FirmwareSet
 from sim_bridge.sil.radio import Radio
@@ -71,7 +71,7 @@ class Bridge:
         self.env: SwarmEnv | None = None
         self._profile = config.faults if isinstance(config.faults, FaultProfile) else load_fault_profile(config.faults)
         self._robots = FirmwareSet(0, self._open_robot_link)  # every robot's firmware, once open
-        self._radio = Radio(config.n_robots, self._profile.max_latency_ticks, self._send_to)
+        self._radio = Radio(config.n_robots, self._profile.max_latency_ticks, lambda k, s: self._robots[k].send(s))
         self._snap = CommandSnap(contract)
         self._record = EpisodeRecord(contract, config.settle_ticks, config.settle_distance_m)
         self._stop = threading.Event()
@@ -90,7 +90,8 @@ class Bridge:
         self.env = SwarmEnv(cfg.env_config(), self.contract)
         try:
             self.env.reset(seed=cfg.env_seed)
-            self._robots = FirmwareSet(cfg.n_robots, self._open_robot_link)
+            self._robots = FirmwareSet(cfg.n_robots, self._open_robot_link,
+                                       answer_duplicates=self.plan.scheme == "mavlink")  # CAN hears itself
         except BaseException:
             self.close()
             raise
@@ -314,9 +315,6 @@ class Bridge:
         return False
 
     # ---- links ---------------------------------------------------------------------------------
-    def _send_to(self, k: int, state: NeighbourState) -> bool:
-        return self._robots[k].send(state)
-
     def _pump(self, timeout_s: float) -> None:
         """Wait up to ``timeout_s`` for traffic on any link; handle everything that arrived."""
         self._robots.pump(timeout_s, self._on_record)
@@ -333,6 +331,8 @@ class Bridge:
         lockstep = self.config.lockstep
         if isinstance(record, WheelCommand):
             r.take_command(record, now, self._tick, lockstep)
+        elif isinstance(record, Heartbeat) and record.role is Role.RUNTIME:
+            r.take_heartbeat(record, now)
         elif isinstance(record, NeighbourState):
             if lockstep:
                 self._radio.store(k, record)

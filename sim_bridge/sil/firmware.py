@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from runtime.contract import Contract
+from runtime.identity import InstanceWatch
 from runtime.links import Link, LinkError
 from runtime.messages import Heartbeat, Record, RobotStatus, Role, SensorFrame, WheelCommand
 
@@ -48,11 +49,21 @@ class FirmwareEmulator:
     (``state_seq`` / ``command`` of the round), the bridge waits until :meth:`answered`.
     Real time: :meth:`take` keeps the latest command and its arrival time; :meth:`wheel_input`
     applies the watchdog at each tick boundary.
+
+    Runtime Heartbeats go to :meth:`take_heartbeat`, which watches their instance nonces
+    (:class:`runtime.identity.InstanceWatch`): two live runtimes speaking for this robot are a
+    duplicate, counted and warned once.  With ``answer_duplicates`` each duplicate heartbeat
+    is answered with the other instance's latest Heartbeat, so the runtime this link replies
+    to hears that its robot id is taken and exits (a runtime's own link drops such frames as
+    its echo otherwise).  Not on a link that hears its own frames back (CAN multicast): the
+    answer would come back as yet another heartbeat of that instance.
     """
 
-    def __init__(self, robot_id: int, link: Link) -> None:
+    def __init__(self, robot_id: int, link: Link, *, answer_duplicates: bool = False) -> None:
         self.robot_id = robot_id
         self.link = link
+        self.answer_duplicates = answer_duplicates
+        self.instances = InstanceWatch()
         self.heard = False  # any record heard since the start (or since it went silent)
         self.wait_from = 0  # lockstep: the first tick whose answers are waited for (heard before its frame)
         self.last_heard_s = -math.inf
@@ -120,6 +131,18 @@ class FirmwareEmulator:
         else:
             self.stale += 1
 
+    def take_heartbeat(self, heartbeat: Heartbeat, now_s: float) -> None:
+        """A runtime Heartbeat for this robot arrived: watch its instance (see the class docstring)."""
+        other = self.instances.hear(heartbeat, now_s)
+        if other is None:
+            return
+        if self.instances.duplicates == 1:
+            log.warning("robot %d: two runtimes speak for it (instances %08x and %08x): its robot id is used twice",
+                        self.robot_id, heartbeat.instance, other)
+        answer = self.instances.latest(other)
+        if self.answer_duplicates and answer is not None:
+            self.send(answer)
+
     def take_state_seq(self, seq: int, tick: int) -> None:
         """Lockstep: a NeighbourState carrying ``seq`` arrived from this robot."""
         if seq == tick:
@@ -175,6 +198,8 @@ class FirmwareEmulator:
             "timeouts": self.timeouts,
             "stale": self.stale,
             "send_errors": self.send_errors,
+            "duplicate_heartbeats": self.instances.duplicates,
+            "duplicate_instances": [f"{i:08x}" for i in sorted(self.instances.instances)],
             "final_status": self.status.name,
             "link": self.link.stats.as_dict(),
         }
@@ -185,16 +210,17 @@ class FirmwareSet:
 
     ``open_link(robot_id)`` opens robot ``robot_id``'s link (robots 1..n); a link without a
     file descriptor makes :meth:`pump` poll every link instead of waiting on the selector.
+    ``answer_duplicates`` goes to every emulator.
     """
 
-    def __init__(self, n_robots: int, open_link: Callable[[int], Link]) -> None:
+    def __init__(self, n_robots: int, open_link: Callable[[int], Link], *, answer_duplicates: bool = False) -> None:
         self.robots: list[FirmwareEmulator] = []
         self._selector: selectors.BaseSelector | None = selectors.DefaultSelector()
         self._polled = False
         try:
             for k in range(n_robots):
                 link = open_link(k + 1)
-                self.robots.append(FirmwareEmulator(k + 1, link))
+                self.robots.append(FirmwareEmulator(k + 1, link, answer_duplicates=answer_duplicates))
                 fd = link.fileno()
                 if fd < 0:
                     self._polled = True

@@ -57,6 +57,8 @@ class RobotReport:
     malformed: int = 0
     rejected: int = 0
     processes: int = 0
+    duplicate_heartbeats: int = 0  # the bridge heard two live runtimes for this robot id this often
+    duplicate_instances: list[str] = field(default_factory=list)  # their instance nonces (hex)
     events: list[str] = field(default_factory=list)
 
 
@@ -164,6 +166,8 @@ def robot_report(robot_id: int, logs: list[Path], bridge_robot: dict[str, Any] |
         rep.dropped += int(link.get("dropped", 0))
         rep.malformed += int(link.get("malformed", 0))
         rep.rejected += int(link.get("rejected", 0))
+        rep.duplicate_heartbeats = int(bridge_robot.get("duplicate_heartbeats", 0))
+        rep.duplicate_instances = [str(i) for i in bridge_robot.get("duplicate_instances", [])]
     return rep
 
 
@@ -258,6 +262,10 @@ def format_report(report: SilReport) -> str:
             f"{radio.get('lost', 0)} lost to faults ({100.0 * radio.get('loss_fraction', 0.0):.1f}%), "
             f"{radio.get('held', 0)} held for latency, {radio.get('relayed', 0)} sent"
         )
+    for r in report.robots:
+        if r.duplicate_heartbeats:
+            lines.append(f"  DUPLICATE ROBOT ID: robot {r.robot_id} was heard from {len(r.duplicate_instances)} runtimes "
+                         f"at once (instances {', '.join(r.duplicate_instances)}; {r.duplicate_heartbeats} heartbeats)")
     if report.crashed:
         lines.append("  CRASHED: " + "; ".join(report.crashed))
     if report.figure:
