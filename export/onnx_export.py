@@ -5,7 +5,11 @@ input ``obs`` ``[batch, 4, 33]`` float32 with a dynamic batch, output ``q`` ``[b
 It is stateless: the whole window goes in, so no LSTM state crosses the process boundary.
 Weights are embedded (no external data), the opset is pinned (default 17), and
 ``metadata_props`` carry the contract (version, fingerprint, full JSON), the task, the
-toolkit version and the training run's summary.
+toolkit version and the training run's summary.  Last, the file is sealed
+(:func:`runtime.model_integrity.seal_model`): a SHA-256 of everything else in it (graph,
+weights, metadata) and, with ``--signing-key``, an HMAC-SHA256 under a key derived from the
+swarm key; ``swarm-runtime`` refuses a model whose seal does not match.  The SHA-256 of the
+whole written file is printed, for ``swarm-runtime --model-sha256``.
 
 After writing, the model is checked: ``onnx.checker``, a dynamic batch that really is
 dynamic (the model is run at batch 1 and 7: the exporter can silently fix a batch-1
@@ -44,6 +48,7 @@ from runtime.cli_args import EXIT_INTERNAL, command, command_parser, setup_loggi
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_output, check_output_path
+from runtime.model_integrity import file_sha256, read_seal, seal_model
 from training.model_io import LoadedModel, load_model
 
 __all__ = ["PolicyExportWrapper", "export_onnx", "ParityReport", "check_parity", "rollout_windows", "random_windows", "DEFAULT_OPSET"]
@@ -109,8 +114,9 @@ def _metadata(model: LoadedModel, contract: Contract) -> dict[str, str]:
     }
 
 
-def export_onnx(model: LoadedModel, out_path: Path, *, opset: int = DEFAULT_OPSET, contract: Contract = CONTRACT_V1) -> Path:
-    """Write the ONNX file atomically and run the structural checks; returns its path."""
+def export_onnx(model: LoadedModel, out_path: Path, *, opset: int = DEFAULT_OPSET, contract: Contract = CONTRACT_V1,
+                swarm_key: bytes | None = None) -> Path:
+    """Write the ONNX file atomically, sealed (signed too with ``swarm_key``), after the structural checks."""
     import onnx
 
     out_path = check_output_path(out_path)
@@ -142,6 +148,7 @@ def export_onnx(model: LoadedModel, out_path: Path, *, opset: int = DEFAULT_OPSE
         onnx.checker.check_model(proto, full_check=True)
         _check_dynamic_batch(proto)
         onnx.save_model(proto, str(tmp), save_as_external_data=False)
+        tmp.write_bytes(seal_model(tmp.read_bytes(), swarm_key))
     return out_path
 
 
@@ -248,10 +255,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
     parser.add_argument("--check", action="store_true", help="only check an existing export against the model (no writing)")
     parser.add_argument("--windows", type=int, default=12000, help="parity windows (>= 10000 recommended)")
+    parser.add_argument("--signing-key", type=Path, metavar="FILE",
+                        help="the swarm key (as swarm-runtime --signing-key): also sign the model with it")
     args = parser.parse_args(argv)
     setup_logging(args, default=logging.WARNING)
     if not 7 <= args.opset <= 21:
         raise ConfigError(f"--opset must be between 7 and 21; got {args.opset}")
+    key = None
+    if args.signing_key is not None:
+        from runtime.links.mavlink_signing import load_signing_key
+
+        key = load_signing_key(None, args.signing_key)
     model = load_model(args.model)
     out = args.output if args.output is not None else args.model.with_suffix(".onnx")
     if args.check:
@@ -259,8 +273,13 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--check: {out} does not exist; export first")
     else:
         check_output_path(out)
-        export_onnx(model, out, opset=args.opset)
-        print(f"wrote {out} (opset {args.opset}, task {model.task}, contract {CONTRACT_V1.fingerprint()})")
+        export_onnx(model, out, opset=args.opset, swarm_key=key)
+        print(f"wrote {out} (opset {args.opset}, task {model.task}, contract {CONTRACT_V1.fingerprint()}"
+              f"{', signed' if key is not None else ''})")
+    data = out.read_bytes()
+    seal = read_seal(data)
+    sealed = "sealed" if seal is not None and seal.digest == seal.covered_sha256 else "NOT sealed"
+    print(f"sha256 {file_sha256(data)}  {out}  ({sealed}; swarm-runtime --model-sha256 takes this digest)")
     rollout = max(1, int(args.windows * 2 / 3))
     report = check_parity(model, out, rollout=rollout, random=max(1, args.windows - rollout))
     print(report.text())

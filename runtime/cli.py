@@ -1,20 +1,24 @@
 """``swarm-runtime --robot-id N``: the per-robot process (control loop, links, failsafes).
 
 Every refusal (bad argument, a link that cannot be opened, a model built for another
-contract, a signing key on a CAN link) is one line on stderr and exit code 2; a clean stop
-(SIGINT, SIGTERM, ``--max-ticks``) sends stop to the firmware, closes the links and exits 0.
+contract or changed since it was exported, a signing key on a CAN link, an unsigned link on
+an address other machines reach without ``--insecure``) is one line on stderr and exit code
+2; a clean stop (SIGINT, SIGTERM, ``--max-ticks``) sends stop to the firmware, closes the
+links and exits 0, also when the ``--log`` disk is full (one warning).  Another runtime heard
+speaking for the same robot id stops the robot and exits 3 with one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import signal
 import threading
 from pathlib import Path
 from typing import Any, TextIO
 
-from runtime.cli_args import EXIT_INTERNAL, command, command_parser, fail, setup_logging
+from runtime.cli_args import EXIT_DUPLICATE_ID, EXIT_INTERNAL, command, command_parser, fail, setup_logging
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
@@ -58,8 +62,16 @@ examples:
   {PROG} --robot-id 7 --model chain.onnx --firmware-link mavlink:serial:/dev/ttyAMA0:921600 \\
       --neighbour-link mavlink:mcast:239.0.0.1:14550 --signing-key swarm.key
 
+signing: a link on an address other machines can reach (anything but loopback, memory:
+and can:virtual) must be signed (--signing-key) unless --insecure is given (warned loudly).
+
+model integrity: a model exported by swarm-export carries its own SHA-256 (checked on load);
+--model-sha256 pins the file's digest (swarm-export prints it); with --signing-key a model
+signed by swarm-export --signing-key must verify (an unsigned one loads with a warning).
+
 exit codes: 0 clean stop (SIGINT/SIGTERM/--max-ticks; stop sent first), 2 refused input
-(bad argument, link cannot be opened, model refused), 1 internal error.
+(bad argument, link cannot be opened, model refused, unsigned non-local link), 3 another
+runtime speaks for this robot id (stop sent first), 1 internal error.
 """
 
 
@@ -79,6 +91,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="default firmware link port = N + robot id (mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--signing-key", type=Path, metavar="FILE",
                    help="MAVLink 2 signing key (32 raw bytes or 64 hex digits): sign every frame, refuse unsigned/forged ones")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow unsigned links on addresses other machines can reach (loud warning)")
+    p.add_argument("--model-sha256", metavar="HEX", default=None,
+                   help="refuse the model unless its file has this SHA-256 (what swarm-export and sha256sum print)")
     p.add_argument("--lockstep", action="store_true", help="act on the bridge's round marker instead of a real-time timer (SIL)")
     p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
                    help="lockstep: act without the marker S seconds after the SensorFrame (default 1.0)")
@@ -134,7 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     setup_logging(args)
 
+    from runtime.links.locality import require_signing
+    from runtime.links.mavlink_signing import load_signing_key
     from runtime.loop import RobotRuntime, RuntimeConfig
+    from runtime.model_integrity import parse_sha256
     from runtime.policy import load_policy_for
 
     links: list[Any] = []
@@ -144,11 +163,17 @@ def main(argv: list[str] | None = None) -> int:
         config = RuntimeConfig(robot_id=args.robot_id, lockstep=args.lockstep,
                                lockstep_timeout_s=args.lockstep_timeout, max_ticks=args.max_ticks,
                                guard=parse_guard(args.guard))
+        pinned = parse_sha256(args.model_sha256) if args.model_sha256 is not None else None
+        key = load_signing_key(None, args.signing_key) if args.signing_key is not None else None
         # the model first: a refused model must not leave a port bound, even briefly
-        policy = load_policy_for(args.task or ("dispersion" if args.model is None else None), args.model, config.contract)
+        task = args.task or ("dispersion" if args.model is None else None)
+        policy = load_policy_for(task, args.model, config.contract, expected_sha256=pinned, swarm_key=key)
         links.append(_open(firmware_address, args.robot_id, "runtime", args.signing_key))
         if neighbour_address is not None:
             links.append(_open(neighbour_address, args.robot_id, "neighbour", args.signing_key))
+        # after opening: a link that cannot be opened is the more concrete problem; nothing was sent yet
+        require_signing([firmware_address, neighbour_address], signed=key is not None, insecure=args.insecure,
+                        key_option="--signing-key")
         if args.log is not None:
             from runtime.files import check_output_path
 
@@ -182,7 +207,13 @@ def main(argv: list[str] | None = None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if log_file is not None:
-            log_file.close()
+            # a full disk: the line buffer could not be flushed; the loop already warned, the stop went out
+            with contextlib.suppress(OSError):
+                log_file.close()
+    if runtime.duplicate_of is not None:
+        return fail(PROG, f"robot id {args.robot_id} is used by another runtime (instance {runtime.duplicate_of:08x}; "
+                          f"this one was {runtime.instance:08x}): the robot was stopped; give every robot its own "
+                          "--robot-id", EXIT_DUPLICATE_ID)
     return 0
 
 

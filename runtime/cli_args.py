@@ -2,7 +2,8 @@
 
 * exit codes: 0 done, 2 refused input (bad argument, unreadable file, a link that cannot be
   opened, a model built for another contract), 1 internal error (a defect or a failed run);
-  130 interrupted;
+  130 interrupted; ``swarm-runtime`` alone: 3 its robot id is used by another runtime
+  (:data:`EXIT_DUPLICATE_ID`);
 * a refusal or an error is ONE line on stderr, ``<prog>: error: <what was wrong and what is
   valid>`` (:class:`OneLineParser`, :func:`fail`, :func:`command`);
 * every command takes ``--version``, ``-v/--verbose`` (debug logging, tracebacks) and
@@ -30,6 +31,7 @@ __all__ = [
     "EXIT_REFUSED",
     "EXIT_INTERNAL",
     "EXIT_INTERRUPTED",
+    "EXIT_DUPLICATE_ID",
     "UsageError",
     "OneLineParser",
     "command",
@@ -44,6 +46,8 @@ EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_REFUSED = 2
 EXIT_INTERRUPTED = 130
+#: swarm-runtime heard another runtime process speaking for its robot id: it stopped its robot and exited
+EXIT_DUPLICATE_ID = 3
 
 #: the one log format of every command (stderr)
 LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"

@@ -6,7 +6,12 @@
 * a model whose weights live in external data files (a robot gets one file);
 * a model whose inputs/outputs are not exactly ``obs [batch, 4, 33]`` -> ``q [batch, 5]``;
 * a model whose embedded contract differs from this runtime's (the message names the
-  fields), or whose fingerprint does not match its own contract (tampered metadata).
+  fields), or whose fingerprint does not match its own contract (tampered metadata);
+* a model that is not the one exported, signed or pinned (:mod:`runtime.model_integrity`,
+  an :class:`~runtime.model_integrity.IntegrityError`): ``expected_sha256`` (the whole
+  file's, ``--model-sha256``) and, with ``swarm_key``, the export signature are checked on
+  the bytes before anything parses them; the embedded digest after the contract check, so
+  a model built for another contract says so first.
 
 The session is single-threaded with spinning off (a Raspberry Pi beside firmware must
 not have a core spun at 100 %) and is warmed up at load.
@@ -24,9 +29,10 @@ import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract, contract_diff
 from runtime.errors import ConfigError, ContractError, UnknownNameError
+from runtime.model_integrity import check_digest, check_pin_and_signature, read_seal
 from runtime.onnx_file import OnnxFileError, external_tensor_count
 
-__all__ = ["OnnxPolicy", "PolicyError", "shipped_model_path", "shipped_tasks", "METADATA_KEYS"]
+__all__ = ["OnnxPolicy", "PolicyError", "shipped_model_path", "shipped_tasks", "load_policy_for", "METADATA_KEYS"]
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +71,8 @@ def shipped_model_path(task: str) -> Path:
 class OnnxPolicy:
     """Greedy policy over contract windows, batch or single."""
 
-    def __init__(self, path: str | Path, contract: Contract = CONTRACT_V1, *, threads: int = 1) -> None:
+    def __init__(self, path: str | Path, contract: Contract = CONTRACT_V1, *, threads: int = 1,
+                 expected_sha256: str | None = None, swarm_key: bytes | None = None) -> None:
         self.path = Path(path)
         self.contract = contract
         try:
@@ -74,6 +81,8 @@ class OnnxPolicy:
             raise PolicyError(f"model file {self.path} does not exist") from None
         except IsADirectoryError:
             raise PolicyError(f"{self.path} is a folder, not an ONNX model file") from None
+        seal = read_seal(data)
+        check_pin_and_signature(data, seal, str(self.path), expected_sha256=expected_sha256, swarm_key=swarm_key)
         try:
             external = external_tensor_count(data)
         except OnnxFileError as exc:
@@ -86,6 +95,7 @@ class OnnxPolicy:
         self._session = self._make_session(data, threads)
         self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         self._check_contract()
+        check_digest(seal, str(self.path))
         self.task = self.metadata.get("swarm.task", "")
         self.contract_fingerprint = self.metadata["swarm.contract_fingerprint"]
         self._check_signature()
@@ -173,14 +183,19 @@ class OnnxPolicy:
             return {}
 
 
-def load_policy_for(task: str | None, model: str | Path | None, contract: Contract = CONTRACT_V1) -> Any:
-    """``--model`` if given (an ONNX file or a ``rule:`` name), else the shipped policy of ``--task``."""
+def load_policy_for(task: str | None, model: str | Path | None, contract: Contract = CONTRACT_V1, *,
+                    expected_sha256: str | None = None, swarm_key: bytes | None = None) -> Any:
+    """``--model`` if given (an ONNX file or a ``rule:`` name), else the shipped policy of ``--task``.
+
+    ``expected_sha256`` and ``swarm_key``: the integrity checks of :class:`OnnxPolicy`.
+    """
     from runtime.rules import is_rule_spec, load_rule
 
     if is_rule_spec(model):
+        if expected_sha256 is not None:
+            raise ConfigError(f"--model-sha256 pins a model file; {model} is a rule policy, which has none")
         return load_rule(str(model), contract)
-    if model is not None:
-        return OnnxPolicy(model, contract)
-    if task is None:
+    if model is None and task is None:
         raise ConfigError("give --task (to use the shipped policy) or --model FILE.onnx")
-    return OnnxPolicy(shipped_model_path(task), contract)
+    path = model if model is not None else shipped_model_path(str(task))
+    return OnnxPolicy(path, contract, expected_sha256=expected_sha256, swarm_key=swarm_key)

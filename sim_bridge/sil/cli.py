@@ -1,8 +1,11 @@
 """``swarm-sim`` (the bridge alone) and ``swarm-sil`` (the bridge plus one runtime process per robot).
 
 Bad input (an unknown task, a robot count the task cannot use, a link the machine lacks,
-a port in use, a model built for another contract, ...) is one line on stderr and exit
-code 2, before any process starts or any port stays bound.  A run that fails after it
+a port in use, a model built for another contract, unsigned links on addresses other
+machines reach without ``--insecure``, ...) is one line on stderr and exit code 2, before
+any process starts or any port stays bound.  ``swarm-sil`` gives its own processes
+``--insecure`` when it has no key (they are its own SIL layout) and warns once when that
+layout reaches beyond this machine (the CAN buses' multicast group, a neighbour link).  A run that fails after it
 started (a crashed process, the wall-clock limit) exits 1; Ctrl-C / SIGTERM stop every
 process and exit 130 / 143.
 """
@@ -80,6 +83,8 @@ def _sim_parser() -> argparse.ArgumentParser:
     mode.add_argument("--lockstep", action="store_true", help="step when every robot has answered (deterministic)")
     mode.add_argument("--realtime", action="store_true", help="step every tau of wall time (default)")
     p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="MAVLink 2 signing key: refuse unsigned or forged frames")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow unsigned links on addresses other machines can reach (loud warning)")
     p.add_argument("--json", type=Path, default=Path("swarm-sim-summary.json"), metavar="FILE",
                    help="JSON summary (default swarm-sim-summary.json)")
     p.add_argument("--tick-log", type=Path, metavar="FILE", help="JSON lines: ready, one per tick, end (for supervisors)")
@@ -94,6 +99,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     args = _sim_parser().parse_args(argv)
     setup_logging(args)
     from runtime.files import check_output_path
+    from runtime.links.locality import require_signing
     from runtime.links.mavlink_signing import load_signing_key
     from sim_bridge.sil.bridge import Bridge
     from sim_bridge.sil.config import BridgeConfig
@@ -110,6 +116,8 @@ def sim_main(argv: list[str] | None = None) -> int:
             join_timeout_s=60.0 if args.join_timeout_s is None else args.join_timeout_s,
             signing_key=key, cut_links=tuple(args.cut_link), relay=not args.no_relay,
         )
+        require_signing([config.plan.bridge_address(k) for k in range(1, config.n_robots + 1)], signed=key is not None,
+                        insecure=args.insecure, key_option="--signing-key-file")
         if args.tick_log is not None:
             try:
                 tick_file = open(check_output_path(args.tick_log), "w", buffering=1, encoding="utf-8")
@@ -202,6 +210,7 @@ def sil_main(argv: list[str] | None = None) -> int:
     prog = "swarm-sil"
     args = _sil_parser().parse_args(argv)
     setup_logging(args, default=logging.WARNING)
+    from runtime.links.locality import non_local_addresses
     from sim_bridge.sil.launcher import SilConfig, SilError, SilRun, run_sil
     from sim_bridge.sil.report import format_report
 
@@ -216,6 +225,15 @@ def sil_main(argv: list[str] | None = None) -> int:
         )
     except SwarmError as exc:
         return fail(prog, str(exc))
+    try:
+        plan = config.bridge_config().plan
+        exposed = non_local_addresses([*(plan.runtime_address(k) for k in range(1, config.n_robots + 1)),
+                                       config.neighbour_link])
+    except SwarmError:
+        exposed = []  # the preflight refuses this configuration with its own message
+    if exposed and config.signing_key_file is None:
+        log.warning("INSECURE: this SIL run's links %s reach other machines and are not signed "
+                    "(give --signing-key-file to sign them)", ", ".join(exposed))
 
     stopped_by: list[int] = []
     runs: list[SilRun] = []

@@ -319,6 +319,8 @@ class SilRun:
             argv += ["--port-base", str(checked.plan.port_base)]
         if cfg.signing_key_file is not None:
             argv += ["--signing-key-file", str(cfg.signing_key_file)]
+        else:
+            argv.append("--insecure")  # its own SIL layout: swarm-sil warned when it leaves this machine
         if not cfg.stop_when_settled:
             argv.append("--no-settle-stop")
         if cfg.neighbour_link is not None:
@@ -364,6 +366,8 @@ class SilRun:
             argv += ["--lockstep", "--lockstep-timeout", str(2.0 * cfg.answer_timeout_s + 1.0)]
         if cfg.signing_key_file is not None:
             argv += ["--signing-key", str(cfg.signing_key_file)]
+        else:
+            argv.append("--insecure")  # its own SIL layout: swarm-sil warned when it leaves this machine
         if cfg.neighbour_link is not None:
             argv += ["--neighbour-link", cfg.neighbour_link]
         argv += ["--guard", "on" if cfg.guard else "off"]

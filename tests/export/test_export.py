@@ -147,6 +147,27 @@ def test_export_bad_input_is_one_line_and_exit_2(model_pt, tmp_path, capsys):
     assert code == 2 and "does not exist" in err and len(err.splitlines()) == 1
 
 
+def test_export_seals_the_model_signs_it_with_the_swarm_key_and_prints_the_file_sha256(model_pt, tmp_path, capsys):
+    import hashlib
+
+    from runtime.model_integrity import DIGEST_KEY, SIGNATURE_KEY, IntegrityError
+    from tests.support.keys import write_key_file
+
+    key_file = write_key_file(tmp_path / "swarm.key")
+    out = tmp_path / "signed.onnx"
+    code = export_main([str(model_pt), "-o", str(out), "--signing-key", str(key_file), "--windows", "300"])
+    printed = capsys.readouterr().out
+    assert code == 0, printed
+    digest = hashlib.sha256(out.read_bytes()).hexdigest()
+    assert f"sha256 {digest}  {out}  (sealed;" in printed
+    meta = {p.key for p in onnx.load(str(out)).metadata_props}
+    assert {DIGEST_KEY, SIGNATURE_KEY} <= meta
+    key = key_file.read_bytes()
+    OnnxPolicy(out, swarm_key=key, expected_sha256=digest)
+    with pytest.raises(IntegrityError):
+        OnnxPolicy(out, swarm_key=bytes(32))
+
+
 @pytest.mark.slow
 def test_swarm_eval_on_onnx_needs_no_torch_and_matches_the_pt(model_pt, model_onnx, tmp_path):
     from training.cli import eval_main
