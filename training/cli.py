@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -27,8 +28,22 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--force", action="store_true", help="overwrite a finished or different run in --out")
     parser.add_argument("--max-episodes", type=int, default=None, help="stop after this many episodes (checkpointed)")
+    parser.add_argument("--workers", type=int, default=None, metavar="N",
+                        help="actor processes that play episodes while this process learns (default 0: one process, "
+                             "bit-reproducible); with workers a run is NOT bit-reproducible. With --ray: the number of "
+                             "Ray actors (default: the cluster's CPUs less one)")
+    parser.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
+                        help="run the actors on Ray: a local Ray without ADDRESS, else the cluster at ADDRESS "
+                             "(HOST:PORT, ray://HOST:PORT or auto); needs the cluster extra")
     args = parser.parse_args(argv)
     setup_logging(args)
+    if args.workers is not None and args.workers < 0:
+        return fail("swarm-train", f"--workers must be >= 0 (0: one process); got {args.workers}")
+    if args.ray is not None and args.workers == 0:
+        return fail("swarm-train", "--ray needs actors: give --workers N >= 1 or leave --workers out")
+    if args.workers is not None and args.workers > (os.cpu_count() or 1):
+        log.warning("--workers %d is more than this machine's %d cores: the actors and the learner will share them",
+                    args.workers, os.cpu_count() or 1)
     try:
         from training.config import load_config_file, load_preset
         from training.runner import Trainer
@@ -43,7 +58,15 @@ def train_main(argv: list[str] | None = None) -> int:
             if args.task is None:
                 return fail("swarm-train", "--task is required with a preset")
             config = load_preset(args.preset or "fast", args.task, seed=args.seed)
-        trainer = Trainer(config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
+        if args.ray is None and not args.workers:
+            trainer = Trainer(config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
+        else:
+            from training.distributed import DistributedTrainer, WorkerConfig
+
+            workers = WorkerConfig(workers=args.workers, use_ray=args.ray is not None,
+                                   ray_address=args.ray if isinstance(args.ray, str) else None)
+            trainer = DistributedTrainer(config, args.out, workers=workers, resume=args.resume, force=args.force,
+                                         progress=not args.quiet)
         model = trainer.run(max_episodes=args.max_episodes)
     except SwarmError as exc:
         return fail("swarm-train", str(exc))
@@ -51,7 +74,10 @@ def train_main(argv: list[str] | None = None) -> int:
         print("swarm-train: interrupted; continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
     if model is None:
-        print(f"stopped after --max-episodes; continue with: swarm-train --out {args.out} --task {config.task} --resume")
+        again = "" if args.workers is None else f" --workers {args.workers}"
+        if args.ray is not None:
+            again += " --ray" if args.ray is True else f" --ray {args.ray}"
+        print(f"stopped after --max-episodes; continue with: swarm-train --out {args.out} --task {config.task} --resume{again}")
         return 0
     summary = trainer.metrics[-1]
     print(f"model: {model}  ({len(trainer.metrics)} episodes, {summary.wall_s:.0f} s)")

@@ -30,6 +30,10 @@ most the episodes since the last checkpoint (``checkpoint_every_episodes``, 1 = 
 episode in flight).  Each episode's start comes from a seed derived from (run seed,
 stage, episode), so a resumed run plays the same episodes as an uninterrupted one.
 
+This runner is one process and bit-reproducible.  :mod:`training.distributed` runs the same
+stages with actor processes or Ray actors playing the episodes (``swarm-train --workers N``,
+``--ray``), into the same files; such a run is not bit-reproducible.
+
 Departures from the thesis, all deliberate:
 
 * Transitions of a failed robot (fault profiles) are not stored: it cannot act.
