@@ -43,7 +43,10 @@ from __future__ import annotations
 
 import json
 import logging
+import zipfile
+import zlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -51,7 +54,7 @@ import numpy as np
 from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError, ContractError
 
-__all__ = ["Batch", "PrioritizedReplay", "linear_beta"]
+__all__ = ["Batch", "PrioritizedReplay", "linear_beta", "read_replay_file"]
 
 logger = logging.getLogger(__name__)
 
@@ -75,6 +78,22 @@ class Batch:
 
     def __len__(self) -> int:
         return int(self.indices.shape[0])
+
+
+def read_replay_file(path: Path) -> dict[str, np.ndarray]:
+    """Every array of a ``replay-*.npz`` written by the runner, read in full; a ConfigError if it is damaged.
+
+    A file cut short (a full disk, a copy interrupted) or otherwise not what the runner wrote
+    is one line naming it, not numpy's traceback.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as arrays:
+            return {name: np.asarray(arrays[name]) for name in arrays.files}
+    except FileNotFoundError:
+        raise ConfigError(f"--resume: the replay file {path} the checkpoint names does not exist") from None
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as exc:
+        raise ConfigError(f"--resume: {path} is damaged or truncated ({type(exc).__name__}: {exc}); "
+                          "restore it or start the run afresh") from None
 
 
 def linear_beta(progress: float, start: float = 0.1, end: float = 1.0) -> float:

@@ -73,7 +73,7 @@ from training.algorithm import DoubleDQN
 from training.config import TrainConfig, check_known_keys, config_from_mapping, config_to_dict
 from training.provenance import source_commit
 from training.exploration import linear_temperature
-from training.replay import PrioritizedReplay, linear_beta
+from training.replay import PrioritizedReplay, linear_beta, read_replay_file
 
 __all__ = ["Trainer", "EpisodeMetrics", "METRIC_FIELDS", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "episode_seed"]
 
@@ -362,8 +362,7 @@ class Trainer:
     def _load_checkpoint(self) -> None:
         state = _load_torch(self.out_dir / "checkpoint.pt")
         self.algo.load_state_dict(state["learner"])
-        with np.load(self.out_dir / state["replay_file"], allow_pickle=False) as arrays:
-            self.replay.load_state_dict(dict(arrays))
+        self.replay.load_state_dict(read_replay_file(self.out_dir / state["replay_file"]))
         self.explore_rng.bit_generator.state = json.loads(state["explore_rng"])
         self.next_stage = int(state["next_stage"])
         self.next_episode = int(state["next_episode"])

@@ -149,6 +149,22 @@ def test_resume_of_another_task_is_refused(tmp_path):
         Trainer(tiny_config("chain", episodes=1), out, resume=True)
 
 
+@pytest.mark.parametrize("damage", ["truncated", "empty", "missing"])
+def test_resume_with_a_damaged_replay_file_is_one_line_and_exit_2(tmp_path, capsys, damage):
+    out = tmp_path / "run"
+    Trainer(tiny_config(episodes=2), out).run(max_episodes=1)
+    (replay,) = out.glob("replay-*.npz")
+    if damage == "missing":
+        replay.unlink()
+    else:
+        replay.write_bytes(replay.read_bytes()[: replay.stat().st_size // 2] if damage == "truncated" else b"")
+    with pytest.raises(ConfigError, match=f"--resume: .*{replay.name}"):
+        Trainer(tiny_config(episodes=2), out, resume=True)
+    code = train_main(["--task", "dispersion", "--out", str(out), "--resume", "--quiet"])
+    err = [line for line in capsys.readouterr().err.splitlines() if "error" in line]
+    assert code == 2 and len(err) == 1 and err[0].startswith("swarm-train: error: --resume: ") and replay.name in err[0]
+
+
 def test_presets_exist_for_every_task_and_load():
     assert set(preset_names()) >= {"paper", "fast"}
     for preset in ("paper", "fast"):
