@@ -37,7 +37,10 @@ __all__ = ["ActorPool", "ProcessActorPool", "RayActorPool"]
 
 log = logging.getLogger(__name__)
 
-#: how long close() waits for an actor process to end by itself before terminating it
+#: how long close() waits for the actor processes to end by themselves before terminating them
+#: (an actor holds nothing worth saving; one still starting up would otherwise delay the end)
+_STOP_GRACE_S = 1.0
+#: how long to wait for a process that was told to end (terminated, or restarted after dying)
 _JOIN_S = 5.0
 
 
@@ -132,7 +135,7 @@ class ProcessActorPool:
                 tickets.put_nowait(None)
             except queue.Full:
                 pass  # the stop event ends it too
-        deadline = time.monotonic() + _JOIN_S
+        deadline = time.monotonic() + _STOP_GRACE_S
         for process in self._processes.values():
             process.join(timeout=max(0.0, deadline - time.monotonic()))
             if process.is_alive():
@@ -215,7 +218,7 @@ class RayActorPool:
                 self._dead.add(worker)
                 continue
             except ray.exceptions.RayTaskError as exc:
-                items.append(ActorFailure(worker, " ".join(str(exc.cause if exc.cause else exc).split())))
+                items.append(ActorFailure.of(worker, exc.cause if isinstance(exc.cause, BaseException) else exc))
                 continue
             if chunk is None:
                 continue

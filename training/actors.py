@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from runtime.contract import Contract
+from runtime.errors import SwarmError
 from sim_bridge.world.env import SwarmEnv
 from sim_bridge.world.rewards import RewardConfig
 from sim_bridge.world.tasks import TaskSpec, get_task
@@ -115,10 +116,17 @@ class TransitionChunk:
 
 @dataclass(frozen=True)
 class ActorFailure:
-    """An actor process stopped on an exception; the learner re-raises its text."""
+    """An actor stopped on an exception; the learner stops the run with its text."""
 
     worker: int
     error: str
+    refused_input: bool  # a SwarmError (bad input, as a one-process run would refuse it), not a defect
+
+    @classmethod
+    def of(cls, worker: int, exc: BaseException) -> "ActorFailure":
+        frames = traceback.extract_tb(exc.__traceback__)
+        where = f" (at {frames[-1].filename}:{frames[-1].lineno})" if frames else ""
+        return cls(worker, f"{type(exc).__name__}: {' '.join(str(exc).split())}{where}", isinstance(exc, SwarmError))
 
 
 def flat_weights(algo: DoubleDQN) -> np.ndarray:
@@ -356,10 +364,8 @@ def run_actor_process(worker: int, config: TrainConfig, contract: Contract, chun
                         return
     except Exception as exc:  # report it; the learner stops the run with this text
         log.debug("worker %d failed", worker, exc_info=True)
-        where = traceback.extract_tb(exc.__traceback__)[-1]
-        text = f"{type(exc).__name__}: {exc} (at {where.filename}:{where.lineno})"
         try:
-            chunks.put(ActorFailure(worker, text), timeout=5)
+            chunks.put(ActorFailure.of(worker, exc), timeout=5)
         except queue.Full:
             pass
         raise SystemExit(1) from None

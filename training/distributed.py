@@ -257,8 +257,8 @@ class DistributedTrainer(Trainer):
 
     def _ingest(self, item: TransitionChunk | ActorFailure, stage_idx: int, started: float, bar: Any) -> int:
         """Store a chunk; returns 1 when it ended an episode (a metrics row was added)."""
-        if isinstance(item, ActorFailure):
-            raise RuntimeError(f"worker {item.worker} failed: {item.error}")
+        if isinstance(item, ActorFailure):  # bad input is refused as one process would; anything else is a defect
+            raise (ConfigError if item.refused_input else RuntimeError)(f"worker {item.worker}: {item.error}")
         held = self._in_flight[item.worker]
         entry = next((e for e in held if e.ticket == item.ticket), None)
         if entry is None or item.ticket.stage_index != stage_idx:

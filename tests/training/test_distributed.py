@@ -18,6 +18,7 @@ import pytest
 import torch
 
 from runtime.cli_args import EXIT_REFUSED
+from runtime.errors import ConfigError
 from tests.support.network import free_udp_port
 from tests.training.test_runner import tiny_config
 from training.actors import EpisodeActor, EpisodeTicket, flat_weights
@@ -148,6 +149,17 @@ def test_a_killed_actor_is_started_again_and_its_episodes_are_played(tmp_path):
     killer.join(timeout=5)
     assert killed and trainer.restarts >= 1
     assert len(trainer.metrics) == 6 and [m.episode for m in trainer.metrics] == [1, 2, 3, 4, 5, 6]
+
+
+def test_an_episode_an_actor_cannot_play_stops_the_run_as_one_process_would(tmp_path):
+    base = tiny_config("dispersion", episodes=2, steps=5)
+    config = dataclasses.replace(base, runner=dataclasses.replace(base.runner, fault_profiles=("no_such_profile",)))
+    with pytest.raises(ConfigError, match="no_such_profile") as single:
+        Trainer(config, tmp_path / "one").run()
+    trainer = DistributedTrainer(config, tmp_path / "two", workers=WorkerConfig(workers=2))
+    with pytest.raises(ConfigError, match=r"worker [12]: UnknownNameError: .*no_such_profile"):
+        trainer.run()
+    assert isinstance(single.value, ConfigError) and trainer._pool is None  # the actors are stopped
 
 
 def _live_processes_in_group(pgid: int) -> list[int]:
