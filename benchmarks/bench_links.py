@@ -45,6 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.links import MalformedFrame, open_link  # noqa: E402
 from runtime.links import can_codec as codec  # noqa: E402
+from runtime.links.can_reassembly import Reassembler  # noqa: E402
 from runtime.messages import HEARTBEAT_ROLES, Heartbeat, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand  # noqa: E402
 
 TICK_HZ = 5.0
@@ -147,7 +148,7 @@ def can_codec_times(seconds: float) -> None:
     for name, record in sample_records().items():
         for fd in (False, True):
             frames = codec.encode(record, 7, fd=fd)
-            reassembler = codec.Reassembler()
+            reassembler = Reassembler()
 
             def decode() -> None:
                 for f in frames:
@@ -295,7 +296,7 @@ def can_fuzz(inputs: int, seed: int) -> bool:
         rng = random.Random(f"{seed}-{decoder}")
         counts = dict(frames=0, records=0, refused=0, crashes=0, hangs=0, undetected=0)
         first_crash = ""
-        reassembler = codec.Reassembler(timeout_s=0.25)
+        reassembler = Reassembler(timeout_s=0.25)
         now = 0.0
         start = time.perf_counter()
         for _ in range(inputs):

@@ -35,6 +35,13 @@ __all__ = [
     "MAVLINK_MAX_DATAGRAM_BYTES",
     "MAVLINK_MAX_FRAMES_PER_DATAGRAM",
     "MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM",
+    "CAN_AUTH_KEY_LABEL",
+    "CAN_AUTH_MAC_BYTES",
+    "CAN_AUTH_FRESHNESS_BYTES",
+    "CAN_AUTH_FRESHNESS_UNIT_S",
+    "CAN_AUTH_WINDOW_S",
+    "CAN_REASSEMBLY_TIMEOUT_S",
+    "CAN_TRANSFERS_PER_STREAM",
     "check_port_base",
     "sil_firmware_address",
 ]
@@ -74,6 +81,29 @@ MAVLINK_MAX_FRAMES_PER_DATAGRAM = 16
 #: cost before the rest of it is dropped: every false start is a resynchronisation, so
 #: without a cap a datagram of magic bytes would cost one frame check per byte.
 MAVLINK_MAX_FALSE_STARTS_PER_DATAGRAM = 8
+
+# ---- CAN reception and authentication (docs/protocol_can.md, "Transfers" and "Authenticated CAN") ----
+#: A classic multi-frame transfer not complete this long after its first frame is discarded
+#: (a transfer's frames go out back to back: a few milliseconds even on a loaded machine).
+CAN_REASSEMBLY_TIMEOUT_S = 0.25
+#: Transfers of one (type, source, destination) a receiver reassembles side by side.  Only one
+#: sender owns a stream, but a forged first frame must not push the genuine transfer out:
+#: a rogue needs this many first frames inside one transfer to do that.
+CAN_TRANSFERS_PER_STREAM = 8
+#: The CAN key is HMAC-SHA256(swarm key, this label): the swarm key file that signs MAVLink
+#: also authenticates CAN, and a MAC of one protocol is never valid in the other.
+CAN_AUTH_KEY_LABEL = b"swarm-can-auth-v1"
+#: Bytes of HMAC-SHA256 an authenticated CAN record carries (classic and FD alike).
+CAN_AUTH_MAC_BYTES = 8
+#: Bytes of the freshness value an authenticated CAN record carries: the low 32 bits of the
+#: sender's freshness counter (receivers rebuild the full value from their own clock).
+CAN_AUTH_FRESHNESS_BYTES = 4
+#: One step of the freshness counter: the counter is the sender's UNIX time in milliseconds
+#: (made strictly increasing per stream).
+CAN_AUTH_FRESHNESS_UNIT_S = 0.001
+#: A receiver refuses an authenticated record whose freshness lies further than this from
+#: its own clock, either way (stale, or from a clock running ahead).
+CAN_AUTH_WINDOW_S = 2.0
 
 
 def check_port_base(port_base: int, n_robots: int) -> int:

@@ -7,13 +7,16 @@ this module is its implementation.  In short:
 * identifier (29 bits, most significant first, lower id wins arbitration)::
 
       28..25 message type   24..17 source robot id   16..9 destination (0 = broadcast)
-      8..3   reserved (0)   2..0   frame index of a multi-frame transfer
+      8 authenticated   7..3 reserved (0)   2..0 frame index of a multi-frame transfer
 
 * every record body starts with an 8-bit link sequence number (per source and
   message type) and ends with a CRC-16/CCITT-FALSE over the identifier's type,
   source and destination bytes followed by the body (little-endian, like every field);
 * classic CAN splits a body into 8-byte frames, index 0, 1, ...; CAN FD sends it in
   one frame padded to the next FD length.  A receiver accepts both forms.
+* an authenticated record (identifier bit 8 set) carries a freshness value and a MAC
+  between its payload and its CRC (:data:`AUTH_TRAILER_BYTES`); sealing and checking
+  them is :mod:`runtime.links.can_auth`, reassembly :mod:`runtime.links.can_reassembly`.
 
 Quantisation (what :func:`quantise` returns, applied on the wire):
 
@@ -34,11 +37,10 @@ from __future__ import annotations
 import binascii
 import enum
 import struct
-from collections import OrderedDict
 from dataclasses import dataclass
 
 from runtime.contract import CONTRACT_V1, Contract
-from runtime.links.base import MalformedFrame, RejectedFrame
+from runtime.links.base import MalformedFrame
 from runtime.messages import (
     BROADCAST_ID,
     MAX_POSITION_M,
@@ -52,6 +54,7 @@ from runtime.messages import (
     SensorFrame,
     WheelCommand,
 )
+from runtime.protocol import CAN_AUTH_FRESHNESS_BYTES, CAN_AUTH_MAC_BYTES
 
 __all__ = [
     "MsgType",
@@ -61,17 +64,22 @@ __all__ = [
     "CAN_ROLES",
     "CLASSIC_PAYLOAD_BYTES",
     "FD_PAYLOAD_BYTES",
+    "AUTH_TRAILER_BYTES",
+    "CRC_BYTES",
+    "LINK_SEQ_MODULUS",
     "body_length",
+    "wire_body_length",
     "frame_count",
     "fd_frame_length",
     "header_for",
     "encode_body",
     "decode_body",
+    "decode_payload",
+    "check_crc",
+    "append_crc",
     "encode",
     "split_body",
     "quantise",
-    "Reassembler",
-    "SequenceTracker",
     "Verdict",
     "screen",
     "acceptance_filters",
@@ -89,11 +97,13 @@ _RESERVED_SHIFT = 3
 _TYPE_MASK = 0xF << _TYPE_SHIFT
 _SOURCE_MASK = 0xFF << _SOURCE_SHIFT
 _DEST_MASK = 0xFF << _DEST_SHIFT
-_RESERVED_MASK = 0x3F << _RESERVED_SHIFT
+_AUTH_BIT = 1 << 8
+_RESERVED_MASK = 0x1F << _RESERVED_SHIFT
 _INDEX_MASK = 0x7
 _EXTENDED_ID_MASK = (1 << 29) - 1
 
-_SEQ_MODULUS = 256
+#: The link sequence is 8 bits: it counts modulo this.
+LINK_SEQ_MODULUS = 256
 #: Reading count meaning "nothing seen".
 _NOTHING_SEEN = 0xFFFF
 _LINEAR_PER_MPS = 10_000  # 0.1 mm/s units
@@ -125,6 +135,10 @@ _NEIGHBOUR = struct.Struct("<BId3f8H")  # lseq, seq, time_s, pose, readings
 _WHEEL = struct.Struct("<BIhhb")  # lseq, seq, linear 0.1 mm/s, angular mrad/s, action
 _HEART = struct.Struct("<BIBI")  # lseq, seq, status, instance (12 bytes with the CRC: two classic frames)
 _CRC = struct.Struct("<H")
+CRC_BYTES = _CRC.size
+#: Bytes an authenticated record carries between its payload and its CRC: the truncated
+#: freshness value, then the truncated MAC (docs/protocol_can.md, "Authenticated CAN").
+AUTH_TRAILER_BYTES = CAN_AUTH_FRESHNESS_BYTES + CAN_AUTH_MAC_BYTES
 _F32 = struct.Struct("<f")
 _U32 = struct.Struct("<I")
 
@@ -145,6 +159,11 @@ def body_length(msg_type: MsgType) -> int:
     return _BODY_LENGTH[msg_type]
 
 
+def wire_body_length(msg_type: MsgType, authenticated: bool = False) -> int:
+    """Bytes of one record body as sent: :func:`body_length`, plus the freshness value and MAC if authenticated."""
+    return _BODY_LENGTH[msg_type] + (AUTH_TRAILER_BYTES if authenticated else 0)
+
+
 def fd_frame_length(n_bytes: int) -> int:
     """The smallest CAN FD data length that holds ``n_bytes``."""
     for length in FD_LENGTHS:
@@ -153,22 +172,23 @@ def fd_frame_length(n_bytes: int) -> int:
     raise ValueError(f"a CAN FD frame holds at most {FD_PAYLOAD_BYTES} bytes; got {n_bytes}")
 
 
-def frame_count(msg_type: MsgType, fd: bool) -> int:
+def frame_count(msg_type: MsgType, fd: bool, authenticated: bool = False) -> int:
     """Frames one record of ``msg_type`` takes: 1 on CAN FD, ceil(length / 8) on classic CAN."""
     if fd:
         return 1
-    return -(-_BODY_LENGTH[msg_type] // CLASSIC_PAYLOAD_BYTES)
+    return -(-wire_body_length(msg_type, authenticated) // CLASSIC_PAYLOAD_BYTES)
 
 
 # ---- identifiers ------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class CanHeader:
-    """The fields of a 29-bit identifier."""
+    """The fields of a 29-bit identifier (``authenticated``: bit 8, the record carries a MAC)."""
 
     msg_type: MsgType
     source: int
     dest: int
     index: int = 0
+    authenticated: bool = False
 
     def to_id(self, index: int | None = None) -> int:
         k = self.index if index is None else index
@@ -176,6 +196,7 @@ class CanHeader:
             (int(self.msg_type) << _TYPE_SHIFT)
             | (self.source << _SOURCE_SHIFT)
             | (self.dest << _DEST_SHIFT)
+            | (_AUTH_BIT if self.authenticated else 0)
             | (k & _INDEX_MASK)
         )
 
@@ -185,7 +206,7 @@ class CanHeader:
         if not 0 <= can_id <= _EXTENDED_ID_MASK:
             raise MalformedFrame(f"CAN id 0x{can_id:X} is not a 29-bit extended id")
         if can_id & _RESERVED_MASK:
-            raise MalformedFrame(f"CAN id 0x{can_id:08X} has reserved bits 8..3 set")
+            raise MalformedFrame(f"CAN id 0x{can_id:08X} has reserved bits 7..3 set")
         kind = can_id >> _TYPE_SHIFT
         if kind not in _VALID_TYPES:
             valid = ", ".join(f"{t.value} ({t.name})" for t in MsgType)
@@ -198,11 +219,17 @@ class CanHeader:
             raise MalformedFrame(
                 f"CAN id 0x{can_id:08X}: destination {dest} is neither broadcast (0) nor 1..{MAX_ROBOT_ID}"
             )
-        return cls(MsgType(kind), source, dest, can_id & _INDEX_MASK)
+        return cls(MsgType(kind), source, dest, can_id & _INDEX_MASK, bool(can_id & _AUTH_BIT))
 
     @property
     def key(self) -> tuple[int, int, int]:
+        """(type, source, destination): the bytes the CRC and the MAC cover ahead of the body."""
         return (int(self.msg_type), self.source, self.dest)
+
+    @property
+    def transfer_key(self) -> tuple[int, int, int, bool]:
+        """What the frames of one transfer share: the key and the authenticated bit."""
+        return (int(self.msg_type), self.source, self.dest, self.authenticated)
 
 
 @dataclass(frozen=True)
@@ -267,10 +294,23 @@ def _crc(header: CanHeader, payload: bytes) -> int:
     return binascii.crc_hqx(payload, binascii.crc_hqx(bytes(header.key), _CRC_INIT))
 
 
+def append_crc(header: CanHeader, data: bytes) -> bytes:
+    """``data`` followed by its CRC (over the header's type, source, destination, then ``data``)."""
+    return data + _CRC.pack(_crc(header, data))
+
+
+def check_crc(header: CanHeader, body: bytes) -> bytes:
+    """``body`` without its trailing CRC; :class:`MalformedFrame` if the CRC does not match."""
+    data, (crc,) = body[:-CRC_BYTES], _CRC.unpack_from(body, len(body) - CRC_BYTES)
+    if _crc(header, data) != crc:
+        raise MalformedFrame(f"{header.msg_type.name} from robot {header.source}: CRC mismatch")
+    return data
+
+
 # ---- bodies -----------------------------------------------------------------------------------
 def encode_body(record: Record, link_seq: int, header: CanHeader, contract: Contract = CONTRACT_V1) -> bytes:
     """The record body (link sequence, fields, CRC) for ``header``."""
-    lseq = link_seq % _SEQ_MODULUS
+    lseq = link_seq % LINK_SEQ_MODULUS
     quantum = contract.reading_quantum_m
     if isinstance(record, SensorFrame):
         flags = int(bool(record.pose_valid)) | (int(record.status) << 1)
@@ -302,17 +342,22 @@ def encode_body(record: Record, link_seq: int, header: CanHeader, contract: Cont
         payload = _HEART.pack(lseq, record.seq, int(record.status), record.instance)
     else:
         raise TypeError(f"not a link record: {type(record).__name__}")
-    return payload + _CRC.pack(_crc(header, payload))
+    return append_crc(header, payload)
 
 
 def decode_body(header: CanHeader, body: bytes, contract: Contract = CONTRACT_V1) -> tuple[Record, int]:
-    """``(record, link_seq)`` from a complete body; :class:`MalformedFrame` on any defect."""
+    """``(record, link_seq)`` from a complete (unauthenticated) body; :class:`MalformedFrame` on any defect."""
     expected = _BODY_LENGTH[header.msg_type]
     if len(body) != expected:
         raise MalformedFrame(f"{header.msg_type.name}: body of {len(body)} bytes; expected {expected}")
-    payload, (crc,) = body[:-2], _CRC.unpack_from(body, expected - 2)
-    if _crc(header, payload) != crc:
-        raise MalformedFrame(f"{header.msg_type.name} from robot {header.source}: CRC mismatch")
+    return decode_payload(header, check_crc(header, body), contract)
+
+
+def decode_payload(header: CanHeader, payload: bytes, contract: Contract = CONTRACT_V1) -> tuple[Record, int]:
+    """``(record, link_seq)`` from a body's payload (no CRC, no MAC: both already checked)."""
+    expected = _BODY_LENGTH[header.msg_type] - CRC_BYTES
+    if len(payload) != expected:
+        raise MalformedFrame(f"{header.msg_type.name}: payload of {len(payload)} bytes; expected {expected}")
     quantum = contract.reading_quantum_m
     kind = header.msg_type
     try:
@@ -388,150 +433,6 @@ def quantise(record: Record, contract: Contract = CONTRACT_V1) -> Record:
     return decode_body(header, encode_body(record, 0, header, contract), contract)[0]
 
 
-# ---- reassembly -------------------------------------------------------------------------------
-@dataclass
-class _Partial:
-    header: CanHeader
-    started_s: float
-    chunks: bytearray
-    next_index: int
-
-
-class Reassembler:
-    """Turns received frames into records, classic multi-frame and CAN FD alike.
-
-    ``push`` returns ``(record, link_seq, header)`` when a frame completes a record,
-    ``None`` while a transfer is incomplete, and raises :class:`MalformedFrame` for a
-    bad frame (unknown layout, wrong length, CRC, continuation without a start,
-    frame out of order).  A broken transfer is counted once: its later frames are
-    dropped quietly until the next frame 0 of that (type, source, destination).
-
-    Transfers that never complete (a later frame 0 of the same stream supersedes
-    them, or they are older than ``timeout_s``) are discarded and added to
-    :attr:`incomplete`; the link reads them with :meth:`take_incomplete`.  At most
-    ``max_partials`` transfers are held, so a flood of starts cannot grow memory.
-    """
-
-    def __init__(self, timeout_s: float = 0.25, contract: Contract = CONTRACT_V1, max_partials: int = 1024) -> None:
-        if not timeout_s > 0:
-            raise ValueError(f"timeout_s must be > 0; got {timeout_s!r}")
-        self.timeout_s = timeout_s
-        self.contract = contract
-        self.max_partials = max_partials
-        self.incomplete = 0
-        # insertion order == start time order, so expiry pops from the front
-        self._partials: OrderedDict[tuple[int, int, int], _Partial] = OrderedDict()
-        self._broken: OrderedDict[tuple[int, int, int], float] = OrderedDict()
-
-    def take_incomplete(self) -> int:
-        n, self.incomplete = self.incomplete, 0
-        return n
-
-    @property
-    def pending(self) -> int:
-        """Transfers started and not yet complete."""
-        return len(self._partials)
-
-    def expire(self, now_s: float) -> None:
-        limit = now_s - self.timeout_s
-        while self._partials:
-            key, partial = next(iter(self._partials.items()))
-            if partial.started_s >= limit:
-                break
-            del self._partials[key]
-            self.incomplete += 1
-        while self._broken:
-            key, since = next(iter(self._broken.items()))
-            if since >= limit:
-                break
-            del self._broken[key]
-
-    def _break(self, key: tuple[int, int, int], now_s: float, reason: str) -> MalformedFrame:
-        self._partials.pop(key, None)
-        self._broken.pop(key, None)
-        self._broken[key] = now_s
-        while len(self._broken) > self.max_partials:
-            self._broken.popitem(last=False)
-        return MalformedFrame(reason)
-
-    def push(self, can_id: int, data: bytes, now_s: float) -> tuple[Record, int, CanHeader] | None:
-        self.expire(now_s)
-        header = CanHeader.from_id(can_id)
-        key = header.key
-        need = _BODY_LENGTH[header.msg_type]
-        n = len(data)
-        name = f"{header.msg_type.name} from robot {header.source}"
-        if header.index == 0:
-            self._broken.pop(key, None)
-            if self._partials.pop(key, None) is not None:
-                self.incomplete += 1  # superseded before it completed
-            if n == need or (need > CLASSIC_PAYLOAD_BYTES and n == fd_frame_length(need)):
-                # whole body in one frame (classic short record, or CAN FD); FD padding is ignored
-                return (*decode_body(header, bytes(data[:need]), self.contract), header)
-            if need > CLASSIC_PAYLOAD_BYTES and n == CLASSIC_PAYLOAD_BYTES:
-                self._partials[key] = _Partial(header, now_s, bytearray(data), 1)
-                while len(self._partials) > self.max_partials:
-                    self._partials.popitem(last=False)  # oldest first
-                    self.incomplete += 1
-                return None
-            raise self._break(key, now_s, f"{name}: first frame of {n} bytes; a {need}-byte record needs "
-                              f"{min(need, CLASSIC_PAYLOAD_BYTES)} (classic) or {fd_frame_length(need)} (FD)")
-        partial = self._partials.get(key)
-        if partial is None:
-            if key in self._broken:
-                return None  # rest of a transfer already counted as broken
-            raise self._break(key, now_s, f"{name}: frame {header.index} without frame 0")
-        if header.index != partial.next_index:
-            raise self._break(key, now_s, f"{name}: frame {header.index} out of order; expected {partial.next_index}")
-        expected = min(CLASSIC_PAYLOAD_BYTES, need - CLASSIC_PAYLOAD_BYTES * header.index)
-        if n != expected:
-            raise self._break(key, now_s, f"{name}: frame {header.index} has {n} bytes; expected {expected}")
-        partial.chunks += data
-        partial.next_index += 1
-        if len(partial.chunks) < need:
-            return None
-        del self._partials[key]
-        return (*decode_body(partial.header, bytes(partial.chunks), self.contract), partial.header)
-
-
-# ---- loss detection ---------------------------------------------------------------------------
-class SequenceTracker:
-    """Detects lost records from gaps in the 8-bit link sequence of each (type, source) stream.
-
-    ``observe`` returns how many records were lost before this one.  A repeated
-    sequence number, or one up to ``stale_window`` behind the last, is a duplicate
-    or late frame: :class:`RejectedFrame`.  A jump further back is taken as the
-    sender restarting and resynchronises without counting.  The first record of a
-    stream counts nothing.  Gaps of 128 or more records cannot be told from a restart.
-    """
-
-    def __init__(self, stale_window: int = 16) -> None:
-        self.stale_window = stale_window
-        self._last: dict[tuple[int, int], int] = {}
-
-    def observe(self, msg_type: int, source: int, link_seq: int) -> int:
-        key = (int(msg_type), source)
-        last = self._last.get(key)
-        if last is None:
-            self._last[key] = link_seq
-            return 0
-        step = (link_seq - last) % _SEQ_MODULUS
-        if step == 0:
-            raise RejectedFrame(f"{MsgType(msg_type).name} from robot {source}: duplicate link sequence {link_seq}")
-        if step >= _SEQ_MODULUS - self.stale_window:
-            raise RejectedFrame(
-                f"{MsgType(msg_type).name} from robot {source}: link sequence {link_seq} "
-                f"is behind {last} (late or replayed)"
-            )
-        self._last[key] = link_seq
-        if step > _SEQ_MODULUS // 2:
-            return 0  # sender restarted
-        return step - 1
-
-    def reset(self) -> None:
-        self._last.clear()
-
-
 # ---- acceptance by role -----------------------------------------------------------------------
 class Verdict(enum.Enum):
     ACCEPT = "accept"
@@ -599,17 +500,21 @@ def screen(role: Role | str, robot_id: int | None, header: CanHeader) -> Verdict
     return Verdict.IGNORE
 
 
-def acceptance_filters(role: Role | str, robot_id: int | None) -> list[dict[str, int | bool]]:
+def acceptance_filters(role: Role | str, robot_id: int | None,
+                       authenticated: bool = False) -> list[dict[str, int | bool]]:
     """python-can ``can_filters`` that pass every frame :func:`screen` may accept or reject.
 
     Masks cover the type, the reserved bits and the fields a rule pins (source "me",
     destination "me"/broadcast); "others" cannot be a mask, so :func:`screen` has the
-    last word.  On SocketCAN the kernel applies them, elsewhere python-can does.
+    last word.  On SocketCAN the kernel applies them, elsewhere python-can does.  An
+    unauthenticated endpoint's masks also pin the authenticated bit to 0; an authenticated
+    endpoint's pass both values, so an unauthenticated frame reaches it and is counted
+    as rejected.
     """
     filters: list[dict[str, int | bool]] = []
     for kind, src_rule, dest_rule in _RULES[Role.parse(role)]:
         can_id = int(kind) << _TYPE_SHIFT
-        mask = _TYPE_MASK | _RESERVED_MASK
+        mask = _TYPE_MASK | _RESERVED_MASK | (0 if authenticated else _AUTH_BIT)
         if src_rule == "me" and robot_id is not None:
             can_id |= robot_id << _SOURCE_SHIFT
             mask |= _SOURCE_MASK

@@ -15,11 +15,17 @@ Receive design.  ``_recv_record`` calls ``bus.recv`` directly, in slices of at m
 ``poll_s`` so that a ``close()`` from another thread ends a blocking ``recv``; there is
 no reader thread and no python-can ``Notifier`` (which stops for good when a listener
 raises).  Frames are screened by role before reassembly (foreign traffic and this
-link's own multicast echo are ignored without counting), reassembled, CRC-checked,
-then passed through the sequence tracker.  Any unexpected exception while decoding
-one frame is logged and counted as malformed; reception goes on.  Only one thread
-should receive on a link at a time (a lock enforces it); sending from another thread
-is fine.
+link's own multicast echo are ignored without counting), reassembled
+(:mod:`runtime.links.can_reassembly`), CRC-checked, then passed through the sequence
+tracker.  Any unexpected exception while decoding one frame is logged and counted as
+malformed; reception goes on.  Only one thread should receive on a link at a time (a
+lock enforces it); sending from another thread is fine.
+
+Authentication.  With ``signing_key`` or ``signing_key_file`` (the swarm key, the file
+MAVLink signing uses) every record goes out sealed (:mod:`runtime.links.can_auth`:
+freshness and a truncated HMAC-SHA256, identifier bit 8 set) and only sealed records
+whose freshness and MAC check out are accepted; unauthenticated, stale, replayed and
+forged ones are counted as rejected.
 
 Send design.  A record's frames go out back to back.  A full transmit buffer
 (``ENOBUFS``/``EAGAIN`` on SocketCAN, a full receiver queue on the virtual bus, a send
@@ -40,7 +46,8 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 from typing import Any
 
 import can
@@ -49,7 +56,9 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, check_known_keys
 from runtime.links import can_codec as codec
 from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
-from runtime.protocol import CAN_UDP_GROUP, CAN_UDP_PORT
+from runtime.links.can_auth import CanAuthConfig, CanSigner, CanVerifier
+from runtime.links.can_reassembly import Reassembler, SequenceTracker
+from runtime.protocol import CAN_AUTH_WINDOW_S, CAN_REASSEMBLY_TIMEOUT_S, CAN_UDP_GROUP, CAN_UDP_PORT
 from runtime.messages import MAX_ROBOT_ID, Heartbeat, NeighbourState, Record, Role, SensorFrame, WheelCommand
 
 __all__ = ["CanLink", "CanLinkOptions", "CanAddress", "parse_can_address", ]
@@ -84,6 +93,11 @@ class CanLinkOptions:
     8-byte frames; a receiver accepts both.  ``bitrate``/``data_bitrate`` go to
     interfaces that configure the controller (SocketCAN takes it from ``ip link``).
     ``bus_options`` are passed to ``can.Bus`` as they are.
+
+    ``signing_key`` (32 bytes) or ``signing_key_file`` (the swarm key file, as MAVLink
+    signing reads it): authenticated CAN (see the module docstring); ``auth_window_s``: how
+    far a record's freshness may lie from this endpoint's clock.  The resolved key is
+    :attr:`auth` (None without one).
     """
 
     robot_id: int | None = None
@@ -91,12 +105,16 @@ class CanLinkOptions:
     fd: bool = False
     bitrate: int | None = None
     data_bitrate: int | None = None
-    reassembly_timeout_s: float = 0.25
+    reassembly_timeout_s: float = CAN_REASSEMBLY_TIMEOUT_S
     send_retries: int = 3
     send_backoff_s: float = 0.002
     poll_s: float = 0.05
     bus_options: Mapping[str, Any] = field(default_factory=dict)
     contract: Contract = CONTRACT_V1
+    signing_key: bytes | None = field(default=None, repr=False)
+    signing_key_file: str | Path | None = None
+    auth_window_s: float = CAN_AUTH_WINDOW_S
+    auth: CanAuthConfig | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         try:
@@ -125,10 +143,17 @@ class CanLinkOptions:
             raise ConfigError(f"send_retries must be an integer >= 0; got {self.send_retries!r}")
         if not self.send_backoff_s >= 0:
             raise ConfigError(f"send_backoff_s must be >= 0 seconds; got {self.send_backoff_s!r}")
+        if self.signing_key is not None or self.signing_key_file is not None:
+            # the one swarm key loader (file checks included); imported here so that
+            # unauthenticated CAN does not load the MAVLink modules
+            from runtime.links.mavlink_signing import load_signing_key
+
+            key = load_signing_key(self.signing_key, self.signing_key_file)
+            object.__setattr__(self, "auth", CanAuthConfig(key, self.auth_window_s))
 
     @classmethod
     def from_kwargs(cls, options: Mapping[str, Any]) -> "CanLinkOptions":
-        check_known_keys(options, [f.name for f in fields(cls)], "CAN link option")
+        check_known_keys(options, [f.name for f in fields(cls) if f.init], "CAN link option")
         return cls(**options)
 
 
@@ -220,14 +245,18 @@ class CanLink(Link):
         self.options = CanLinkOptions.from_kwargs(options)
         self.target = parse_can_address(address)
         opts = self.options
-        self._reassembler = codec.Reassembler(opts.reassembly_timeout_s, opts.contract)
-        self._tracker = codec.SequenceTracker()
+        auth = opts.auth
+        self._signer = CanSigner(auth) if auth is not None else None
+        verifier = CanVerifier(auth) if auth is not None else None
+        self._reassembler = Reassembler(opts.reassembly_timeout_s, opts.contract, verifier=verifier)
+        # with authentication freshness refuses replays; the sequence only counts losses
+        self._tracker = SequenceTracker(refuse_repeats=auth is None)
         self._tx_seq: dict[tuple[int, int], int] = {}
         self._tx_lock = threading.Lock()
         self._rx_lock = threading.Lock()
         kwargs: dict[str, Any] = {
             "interface": self.target.interface,
-            "can_filters": codec.acceptance_filters(opts.role, opts.robot_id),
+            "can_filters": codec.acceptance_filters(opts.role, opts.robot_id, authenticated=auth is not None),
             "fd": opts.fd,
             **self.target.kwargs,
         }
@@ -244,7 +273,8 @@ class CanLink(Link):
             self._closed = True
             raise _open_failure(address, self.target, exc) from exc
         log.debug(
-            "%s: open as %s robot %s (%s)", address, opts.role.label, opts.robot_id, "FD" if opts.fd else "classic"
+            "%s: open as %s robot %s (%s%s)", address, opts.role.label, opts.robot_id, "FD" if opts.fd else "classic",
+            ", authenticated" if auth is not None else "",
         )
 
     # ---- helpers ---------------------------------------------------------------------------
@@ -255,6 +285,11 @@ class CanLink(Link):
     @property
     def role(self) -> Role:
         return self.options.role
+
+    @property
+    def authenticated(self) -> bool:
+        """Whether this link seals what it sends and accepts only authenticated records."""
+        return self._signer is not None
 
     @property
     def bus(self) -> can.BusABC:
@@ -287,7 +322,11 @@ class CanLink(Link):
         source = opts.robot_id if isinstance(record, WheelCommand) else None
         header = codec.header_for(record, source)
         link_seq = self._next_link_seq((int(header.msg_type), header.source))
-        body = codec.encode_body(record, link_seq, header, opts.contract)
+        if self._signer is None:
+            body = codec.encode_body(record, link_seq, header, opts.contract)
+        else:
+            header = replace(header, authenticated=True)
+            body = self._signer.seal_body(header, codec.encode_body(record, link_seq, header, opts.contract))
         for frame in codec.split_body(header, body, opts.fd):
             message = can.Message(
                 arbitration_id=frame.can_id,
@@ -377,7 +416,7 @@ class CanLink(Link):
             if done is None:
                 return None
             record, link_seq, header = done
-            self._count_dropped(self._tracker.observe(header.msg_type, header.source, link_seq))
+            self._count_dropped(self._tracker.observe(header.msg_type, header.source, link_seq, record))
             return record
         except (MalformedFrame, RejectedFrame):
             raise
@@ -389,10 +428,12 @@ class CanLink(Link):
     def _count_incomplete(self, now: float) -> None:
         self._reassembler.expire(now)
         lost = self._reassembler.take_incomplete()
-        if lost:
-            log.debug("%s: %d incomplete multi-frame transfer(s) discarded", self.address, lost)
+        refused = self._reassembler.take_refused()
+        if lost or refused:
+            log.debug("%s: %d incomplete multi-frame transfer(s) discarded, %d refused", self.address, lost, refused)
             with self._stats_lock:
                 self.stats.malformed += lost
+                self.stats.rejected += refused
 
     def _fileno(self) -> int:
         try:

@@ -1,13 +1,15 @@
-"""CAN link pairs for the contract suite: virtual (classic), virtual (FD), udp_multicast (classic).
+"""CAN link pairs for the contract suite: virtual (classic, FD), udp_multicast (classic), and authenticated ones.
 
 Each pair is firmware and runtime of robot 3, plus ``neighbour``: the runtime of
 robot 4 on the same bus (for NeighbourState runtime <-> runtime).  Fault injection
 goes through the firmware link's python-can bus, so the frames really travel the
-bus the links use.
+bus the links use.  The authenticated pairs share one swarm key; the corrupt frame they
+get is unauthenticated (refused and counted as rejected).
 """
 
 from __future__ import annotations
 
+import os
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -38,7 +40,7 @@ def _lose_next_transfer(bus: can.BusABC) -> Callable[[], None]:
         def dropping_send(msg: can.Message, timeout: float | None = None) -> None:
             # nothing is transmitted; after the transfer's last frame the class's send is back
             header = codec.CanHeader.from_id(msg.arbitration_id)
-            if msg.is_fd or header.index == codec.frame_count(header.msg_type, fd=False) - 1:
+            if msg.is_fd or header.index == codec.frame_count(header.msg_type, False, header.authenticated) - 1:
                 del bus.send
 
         bus.send = dropping_send  # type: ignore[method-assign]
@@ -62,10 +64,10 @@ def _inject_corrupt(bus: can.BusABC, fd: bool) -> Callable[[], None]:
     return inject
 
 
-def make_pair(address: str, fd: bool) -> CanLinkPair:
-    firmware = open_link(address, robot_id=ROBOT, role="firmware", fd=fd)
-    runtime = open_link(address, robot_id=ROBOT, role="runtime", fd=fd)
-    neighbour = open_link(address, robot_id=NEIGHBOUR, role="runtime", fd=fd)
+def make_pair(address: str, fd: bool, signing_key: bytes | None = None) -> CanLinkPair:
+    firmware = open_link(address, robot_id=ROBOT, role="firmware", fd=fd, signing_key=signing_key)
+    runtime = open_link(address, robot_id=ROBOT, role="runtime", fd=fd, signing_key=signing_key)
+    neighbour = open_link(address, robot_id=NEIGHBOUR, role="runtime", fd=fd, signing_key=signing_key)
     links = (firmware, runtime, neighbour)
 
     def close() -> None:
@@ -82,16 +84,20 @@ def make_pair(address: str, fd: bool) -> CanLinkPair:
     )
 
 
-def _virtual(fd: bool) -> Callable[[], CanLinkPair]:
-    return lambda: make_pair(f"can:virtual:contract-{uuid.uuid4().hex}", fd)
+def _virtual(fd: bool, signed: bool = False) -> Callable[[], CanLinkPair]:
+    return lambda: make_pair(f"can:virtual:contract-{uuid.uuid4().hex}", fd, os.urandom(32) if signed else None)
 
 
-def _udp_multicast() -> CanLinkPair:
-    return make_pair(f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port(ANY_INTERFACE)}", False)
+def _udp_multicast(signed: bool = False) -> Callable[[], CanLinkPair]:
+    return lambda: make_pair(f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port(ANY_INTERFACE)}", False,
+                             os.urandom(32) if signed else None)
 
 
 PAIRS: dict[str, Callable[[], LinkPair]] = {
     "can-virtual-classic": _virtual(False),
     "can-virtual-fd": _virtual(True),
-    "can-udp_multicast-classic": _udp_multicast,
+    "can-udp_multicast-classic": _udp_multicast(),
+    "can-virtual-classic-authenticated": _virtual(False, signed=True),
+    "can-virtual-fd-authenticated": _virtual(True, signed=True),
+    "can-udp_multicast-classic-authenticated": _udp_multicast(signed=True),
 }

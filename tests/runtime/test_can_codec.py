@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 from runtime.contract import CONTRACT_V1, readings_from_distances
 from runtime.links import MalformedFrame, RejectedFrame
 from runtime.links import can_codec as codec
-from runtime.links.can_codec import CanFrame, CanHeader, MsgType, Reassembler, SequenceTracker, Verdict
+from runtime.links.can_codec import CanFrame, CanHeader, MsgType, Verdict
+from runtime.links.can_reassembly import Reassembler, SequenceTracker
 from runtime.messages import (
     HEARTBEAT_ROLES,
     MAX_YAW_RAD,
@@ -218,25 +219,106 @@ def test_memory_stays_bounded_under_a_flood_of_starts() -> None:
     assert reassembler.take_incomplete() == 500 - 64
 
 
+def _bogus_first_frame(frames: list[CanFrame], fill: int = 0xAA) -> CanFrame:
+    """A forged first frame for the transfer of ``frames``: the same identifier, other bytes."""
+    return CanFrame(frames[0].can_id, bytes([fill]) * 8)
+
+
+@pytest.mark.parametrize("after", range(0, 6), ids=lambda k: f"after-frame-{k}")
+def test_a_forged_first_frame_slipped_into_a_transfer_costs_one_count_not_the_record(after) -> None:
+    record = records()[0]
+    frames = codec.encode(record, 9)
+    interleaved = frames[: after + 1] + [_bogus_first_frame(frames)] + frames[after + 1 :]
+    reassembler = Reassembler()
+    out = push_all(reassembler, interleaved)
+    assert out is not None and out[0] == codec.quantise(record)
+    reassembler.expire(10.0)
+    assert reassembler.take_incomplete() == 1  # the forged transfer, once
+
+
+def test_one_forged_first_frame_per_transfer_costs_no_record_of_a_stream() -> None:
+    reassembler = Reassembler()
+    got = []
+    for seq in range(40):
+        frames = codec.encode(SensorFrame(3, seq, 0.2 * seq, (0.1,) * 8, (1.0, 2.0, 0.5)), seq)
+        frames.insert(1 + seq % 5, _bogus_first_frame(frames, seq))
+        got += [r[0].seq for f in frames if (r := reassembler.push(f.can_id, f.data, 0.2 * seq))]
+    assert got == list(range(40))
+
+
+def test_a_genuine_transfer_outlives_more_forged_first_frames_than_a_stream_holds() -> None:
+    record = records()[0]
+    frames = codec.encode(record, 9)
+    reassembler = Reassembler(per_stream=4)
+    forged = [_bogus_first_frame(frames, k) for k in range(10)]
+    # the genuine transfer took its second frame: fresh forged starts are pushed out before it
+    sequence = forged[:3] + frames[:2] + forged[3:] + frames[2:]
+    assert push_all(reassembler, sequence)[0] == codec.quantise(record)
+
+
+def test_a_stray_continuation_frame_is_counted_once_and_the_genuine_transfer_goes_on() -> None:
+    record = records()[0]
+    frames = codec.encode(record, 9)
+    stray = CanFrame(frames[3].can_id, bytes(8))  # frame 3 while the transfer waits for frame 2
+    reassembler = Reassembler()
+    for f in frames[:2]:
+        assert reassembler.push(f.can_id, f.data, 0.0) is None
+    with pytest.raises(MalformedFrame, match="frame 3 out of order; expected 2"):
+        reassembler.push(stray.can_id, stray.data, 0.0)
+    assert push_all(reassembler, frames[2:])[0] == codec.quantise(record)
+    reassembler.expire(10.0)
+    assert reassembler.take_incomplete() == 0
+
+
 # ---- sequence numbers -------------------------------------------------------------------------
+def _command(seq: int, action: int = 1) -> WheelCommand:
+    return WheelCommand(3, seq, 0.04, 0.0, action)
+
+
 def test_sequence_gaps_count_lost_records_across_the_wrap() -> None:
     tracker = SequenceTracker()
-    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 250) == 0
-    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 251) == 0
-    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 2) == 6  # 252..255, 0, 1 lost
-    assert tracker.observe(MsgType.HEARTBEAT_FIRMWARE, 3, 100) == 0  # another stream
-    assert tracker.observe(MsgType.SENSOR_FRAME, 4, 0) == 0  # another robot
+    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 250, _command(1)) == 0
+    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 251, _command(2)) == 0
+    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 2, _command(3)) == 6  # 252..255, 0, 1 lost
+    assert tracker.observe(MsgType.HEARTBEAT_FIRMWARE, 3, 100, _command(4)) == 0  # another stream
+    assert tracker.observe(MsgType.SENSOR_FRAME, 4, 0, _command(5)) == 0  # another robot
 
 
-def test_duplicates_and_late_frames_are_rejected_a_restart_resyncs() -> None:
+def test_duplicates_and_replayed_late_frames_are_rejected_a_restart_resyncs() -> None:
     tracker = SequenceTracker(stale_window=16)
-    tracker.observe(MsgType.WHEEL_COMMAND, 3, 100)
+    tracker.observe(MsgType.WHEEL_COMMAND, 3, 95, _command(95))
+    assert tracker.observe(MsgType.WHEEL_COMMAND, 3, 100, _command(100)) == 4
     with pytest.raises(RejectedFrame, match="duplicate"):
-        tracker.observe(MsgType.WHEEL_COMMAND, 3, 100)
+        tracker.observe(MsgType.WHEEL_COMMAND, 3, 100, _command(100))
     with pytest.raises(RejectedFrame, match="behind"):
-        tracker.observe(MsgType.WHEEL_COMMAND, 3, 95)
-    assert tracker.observe(MsgType.WHEEL_COMMAND, 3, 10) == 0  # far behind: the sender restarted
-    assert tracker.observe(MsgType.WHEEL_COMMAND, 3, 11) == 0
+        tracker.observe(MsgType.WHEEL_COMMAND, 3, 95, _command(95))  # a replay of a record already accepted
+    assert tracker.observe(MsgType.WHEEL_COMMAND, 3, 10, _command(10)) == 0  # far behind: the sender restarted
+    assert tracker.observe(MsgType.WHEEL_COMMAND, 3, 11, _command(11)) == 0
+
+
+def test_a_record_spoofed_with_the_next_sequence_number_does_not_lock_the_genuine_stream_out() -> None:
+    tracker = SequenceTracker(stale_window=16)
+    tracker.observe(MsgType.WHEEL_COMMAND, 3, 40, _command(40))
+    accepted = []
+    for lseq in range(41, 61):
+        rogue = _command(1000 + lseq, action=3)
+        tracker.observe(MsgType.WHEEL_COMMAND, 3, lseq, rogue)  # the rogue takes the next number first
+        tracker.observe(MsgType.WHEEL_COMMAND, 3, lseq, _command(lseq))  # the genuine record: no duplicate
+        accepted.append(lseq)
+    assert accepted == list(range(41, 61))
+    # a jump ahead does not make the genuine numbers behind it "late"
+    tracker.observe(MsgType.WHEEL_COMMAND, 3, 75, _command(2000, action=3))
+    assert [tracker.observe(MsgType.WHEEL_COMMAND, 3, lseq, _command(lseq)) for lseq in range(61, 77)] == [0] * 16
+    # what the rogue sent is refused when it comes again, like any repeat
+    with pytest.raises(RejectedFrame, match="duplicate"):
+        tracker.observe(MsgType.WHEEL_COMMAND, 3, 76, _command(76))
+
+
+def test_with_authentication_the_sequence_only_counts_losses() -> None:
+    tracker = SequenceTracker(refuse_repeats=False)
+    tracker.observe(MsgType.SENSOR_FRAME, 3, 7, _command(1))
+    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 7, _command(1)) == 0  # freshness decided it was new
+    assert tracker.observe(MsgType.SENSOR_FRAME, 3, 10, _command(2)) == 2
 
 
 # ---- roles ------------------------------------------------------------------------------------

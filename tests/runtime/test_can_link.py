@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import os
 import socket
 import threading
 import time
@@ -236,4 +237,102 @@ def test_fd_and_classic_endpoints_interoperate_on_one_virtual_bus(links) -> None
     runtime = links(address, robot_id=3, role="runtime", fd=False)
     firmware = links(address, robot_id=3, role="firmware", fd=True)
     firmware.send(SENSOR)
+    assert runtime.recv(1.0) == runtime.quantise(SENSOR)
+
+
+# ---- forged traffic, unauthenticated ----------------------------------------------------------
+def _send_raw(bus: can.BusABC, frames: list[codec.CanFrame]) -> None:
+    for frame in frames:
+        bus.send(can.Message(arbitration_id=frame.can_id, is_extended_id=True, data=frame.data, is_fd=frame.is_fd))
+
+
+def test_a_rogue_taking_the_next_link_sequence_does_not_lock_the_genuine_frames_out(links) -> None:
+    address = channel()
+    runtime = links(address, robot_id=3, role="runtime")
+    firmware = links(address, robot_id=3, role="firmware")
+    rogue = links(address, role="monitor")
+    genuine = []
+    for seq in range(10):
+        if seq:  # before each genuine record: a forged one with the number the genuine one will use
+            _send_raw(rogue.bus, codec.encode(SensorFrame(3, 500 + seq, 9.0, (0.5,) * 8, (1.0, 1.0, 0.0)), seq))
+        frame = SensorFrame(3, seq, 0.2 * seq, (0.1,) * 8, (0.0, 0.0, 0.0))
+        firmware.send(frame)
+        genuine.append(runtime.quantise(frame))
+    received = runtime.recv_all()
+    assert [r for r in received if r.seq < 500] == genuine  # every genuine record arrived
+    assert runtime.stats.rejected == 0
+
+
+def test_a_forged_first_frame_slipped_into_every_transfer_costs_no_record(links) -> None:
+    address = channel()
+    runtime = links(address, robot_id=3, role="runtime")
+    rogue = links(address, role="monitor")
+    sent = []
+    for seq in range(10):
+        frames = codec.encode(SensorFrame(3, seq, 0.2 * seq, (0.1,) * 8, (0.0, 0.0, 0.0)), seq)
+        _send_raw(rogue.bus, frames[:2] + [codec.CanFrame(frames[0].can_id, bytes(8))] + frames[2:])
+        sent.append(seq)
+    assert [r.seq for r in runtime.recv_all()] == sent
+    assert runtime.recv(0.4) is None  # past the reassembly timeout: the last forged transfer expires
+    assert runtime.stats.malformed == 10  # each forged transfer, once
+
+
+# ---- authenticated links ----------------------------------------------------------------------
+def test_a_key_or_a_key_file_turns_authentication_on_and_the_key_is_never_printed(links, tmp_path) -> None:
+    from tests.support.keys import write_key_file
+
+    key_file = write_key_file(tmp_path / "swarm.key", hex_digits=True)
+    address = channel()
+    by_file = links(address, robot_id=3, role="runtime", signing_key_file=key_file)
+    by_bytes = links(address, robot_id=3, role="firmware", signing_key=bytes.fromhex(key_file.read_text()))
+    assert by_file.authenticated and by_bytes.authenticated and not links(address, role="monitor").authenticated
+    assert key_file.read_text().strip() not in repr(by_bytes.options)
+    by_bytes.send(SENSOR)
+    assert by_file.recv(1.0) == by_file.quantise(SENSOR)
+    with pytest.raises(ConfigError, match="32 bytes"):
+        open_link(channel(), robot_id=3, signing_key=b"short")
+    with pytest.raises(ConfigError, match="auth_window_s"):
+        open_link(channel(), robot_id=3, signing_key=bytes(32), auth_window_s=-1.0)
+
+
+def test_an_authenticated_link_rejects_unauthenticated_and_foreign_key_records(links) -> None:
+    address = channel()
+    key = os.urandom(32)
+    runtime = links(address, robot_id=3, role="runtime", signing_key=key)
+    links(address, robot_id=3, role="firmware").send(SENSOR)  # no key
+    links(address, robot_id=3, role="firmware", signing_key=os.urandom(32)).send(SENSOR)  # another key
+    assert runtime.recv(0.3) is None
+    assert runtime.stats.rejected == 2 and runtime.stats.received == 0
+    links(address, robot_id=3, role="firmware", signing_key=key).send(SENSOR)
+    assert runtime.recv(1.0) == runtime.quantise(SENSOR)
+
+
+def test_an_unauthenticated_link_does_not_read_authenticated_records(links) -> None:
+    address = channel()
+    runtime = links(address, robot_id=3, role="runtime")
+    links(address, robot_id=3, role="firmware", signing_key=os.urandom(32)).send(SENSOR)
+    assert runtime.recv(0.3) is None
+    assert runtime.stats.received == 0  # its filters pin the authenticated bit to 0
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_an_authenticated_link_rejects_replayed_frames(links, fd) -> None:
+    address = channel()
+    key = os.urandom(32)
+    runtime = links(address, robot_id=3, role="runtime", signing_key=key, fd=fd)
+    firmware = links(address, robot_id=3, role="firmware", signing_key=key, fd=fd)
+    recorder = can.Bus(interface="virtual", channel=parse_can_address(address).channel)  # no filters: hears all
+    try:
+        firmware.send(SENSOR)
+        assert runtime.recv(1.0) == runtime.quantise(SENSOR)
+        captured = []
+        while (message := recorder.recv(0.1)) is not None:
+            captured.append(codec.CanFrame(message.arbitration_id, bytes(message.data), message.is_fd))
+        assert captured and all(codec.CanHeader.from_id(f.can_id).authenticated for f in captured)
+        _send_raw(recorder, captured)
+    finally:
+        recorder.shutdown()
+    assert runtime.recv(0.3) is None
+    assert runtime.stats.rejected == 1
+    firmware.send(SENSOR)  # the genuine stream goes on
     assert runtime.recv(1.0) == runtime.quantise(SENSOR)

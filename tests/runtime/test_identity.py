@@ -12,6 +12,7 @@ import pytest
 
 from runtime.identity import DUPLICATE_WINDOW_S, InstanceWatch, is_other_instance, new_instance
 from runtime.links import can_codec
+from runtime.links.can_reassembly import Reassembler
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_codec import MavlinkCodec
 from runtime.links.mavlink_signing import SigningConfig
@@ -73,7 +74,7 @@ def test_can_carries_the_instance_in_the_heartbeat_body(instance, fd):
     frames = can_codec.encode(sent, 4, fd=fd)
     assert len(frames) == (1 if fd else 2)
     assert can_codec.body_length(can_codec.MsgType.HEARTBEAT_RUNTIME) == 12
-    reassembler = can_codec.Reassembler()
+    reassembler = Reassembler()
     results = [reassembler.push(f.can_id, f.data, 0.0) for f in frames]
     assert results[-1][0] == sent and results[-1][1] == 4
 
