@@ -1,7 +1,7 @@
 """``swarm-runtime --robot-id N``: the per-robot process (control loop, links, failsafes).
 
 Every refusal (bad argument, a link that cannot be opened, a model built for another
-contract or changed since it was exported, a signing key on a CAN link, an unsigned link on
+contract or changed since it was exported, an unsigned link on
 an address other machines reach without ``--insecure``) is one line on stderr and exit code
 2; a clean stop (SIGINT, SIGTERM, ``--max-ticks``) sends stop to the firmware, closes the
 links and exits 0, also when the ``--log`` disk is full (one warning).  Another runtime heard
@@ -90,7 +90,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--port-base", type=int, metavar="N", default=None,
                    help="default firmware link port = N + robot id (mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--signing-key", type=Path, metavar="FILE",
-                   help="MAVLink 2 signing key (32 raw bytes or 64 hex digits): sign every frame, refuse unsigned/forged ones")
+                   help="the swarm key (32 raw bytes or 64 hex digits): MAVLink 2 signing and CAN authentication; "
+                        "sign every frame, refuse unsigned, forged and replayed ones")
     p.add_argument("--insecure", action="store_true",
                    help="allow unsigned links on addresses other machines can reach (loud warning)")
     p.add_argument("--model-sha256", metavar="HEX", default=None,
@@ -123,12 +124,6 @@ def _resolve_links(args: argparse.Namespace) -> tuple[str, str | None]:
         firmware = sil_firmware_address(args.link or "mavlink", args.robot_id, "runtime", port_base=args.port_base)
     neighbour = args.neighbour_link
     if args.signing_key is not None:
-        for address in (firmware, neighbour):
-            if address is not None and _scheme(address) == "can":
-                raise ConfigError(
-                    f"--signing-key cannot protect {address}: the CAN transport has no message signing "
-                    "(its frames carry no authentication); use MAVLink links to sign, or drop --signing-key"
-                )
         if not args.signing_key.is_file():
             raise ConfigError(f"--signing-key {args.signing_key}: no such file")
     if args.max_ticks is not None and args.max_ticks < 1:

@@ -24,7 +24,8 @@ command; the watchdog stops a robot at the exact moment inside the tick; overrun
 counted.  ``docs/protocol.md`` (sections 6 and 7) is the specification of both modes.
 
 On CAN each robot has its own bus; the bridge hears its own multicast relays back and drops them
-by sender.  CAN has no signing: a process on a robot's bus can command it.
+by sender.  Without a key a process on a robot's bus can command it; with one (authenticated
+CAN, ``docs/protocol_can.md``) only holders of the swarm key can.
 """
 
 from __future__ import annotations
@@ -109,7 +110,8 @@ class Bridge:
             # robot_id: this link answers (and pins its reply address to) only that robot's runtime
             return open_link(address, role="bridge", robot_id=robot_id, signing_key=self.config.signing_key,
                              accept=from_robot)
-        return open_link(address, role="bridge", accept=from_robot)
+        # the swarm key signs MAVLink and authenticates CAN alike
+        return open_link(address, role="bridge", signing_key=self.config.signing_key, accept=from_robot)
 
     def close(self) -> None:
         self._robots.close()

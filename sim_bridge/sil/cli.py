@@ -82,7 +82,7 @@ def _sim_parser() -> argparse.ArgumentParser:
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true", help="step when every robot has answered (deterministic)")
     mode.add_argument("--realtime", action="store_true", help="step every tau of wall time (default)")
-    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="MAVLink 2 signing key: refuse unsigned or forged frames")
+    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="the swarm key: MAVLink 2 signing or CAN authentication; refuse unsigned, forged, replayed frames")
     p.add_argument("--insecure", action="store_true",
                    help="allow unsigned links on addresses other machines can reach (loud warning)")
     p.add_argument("--json", type=Path, default=Path("swarm-sim-summary.json"), metavar="FILE",
@@ -187,7 +187,7 @@ def _sil_parser() -> argparse.ArgumentParser:
                    help="the runtimes' safety guard (default on, as on robots)")
     p.add_argument("--lockstep", action="store_true", help="deterministic: the twin steps when every robot answered "
                                                           "(default: real time, tau = 0.2 s)")
-    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="MAVLink 2 signing key for every link")
+    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="the swarm key for every link: MAVLink 2 signing or CAN authentication")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the report (per tick trajectory included) as JSON")
     p.add_argument("--figure", type=Path, metavar="FILE.png", help="write the top-view trajectory figure")
     p.add_argument("--no-settle-stop", action="store_true", help="run all K steps instead of ending when settled")

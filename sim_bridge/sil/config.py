@@ -134,8 +134,8 @@ class BridgeConfig:
                 raise ConfigError(f"{name} must be > 0 seconds; got {getattr(self, name)!r}")
         if not (isinstance(self.join_timeout_s, (int, float)) and self.join_timeout_s >= 0):
             raise ConfigError(f"join_timeout_s must be >= 0 seconds; got {self.join_timeout_s!r}")
-        if self.signing_key is not None and link_plan(self.link, self.port_base, self.n_robots).scheme != "mavlink":
-            raise ConfigError("message signing exists on MAVLink only; use --link mavlink or drop the signing key")
+        if self.signing_key is not None and (not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32):
+            raise ConfigError("the signing key (the swarm key: MAVLink signing, CAN authentication) must be 32 bytes")
         if not self.relay:
             profile = self.faults if isinstance(self.faults, FaultProfile) else load_fault_profile(self.faults)
             if self.lockstep:

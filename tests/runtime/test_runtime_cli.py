@@ -72,7 +72,6 @@ def _refusals(model: Path, foreign: Path, busy_port: int, key: Path) -> dict[str
         "no such CAN interface": (["--robot-id", "3", *m, "--firmware-link", "can:socketcan:nosuchcan9"], "can:socketcan:nosuchcan9"),
         "model for another contract": (["--robot-id", "3", "--model", str(foreign)], "fields that differ from this runtime's: tau_s"),
         "missing model": (["--robot-id", "3", "--model", str(model.with_name("absent.onnx"))], "does not exist"),
-        "signing on CAN": (["--robot-id", "3", *m, "--link", "can", "--signing-key", str(key)], "CAN transport has no message signing"),
         "port base too high": (["--robot-id", "3", *m, "--port-base", "65534"], "ports are 1..65535"),
         "port base with an address": (["--robot-id", "3", *m, "--port-base", "100", "--firmware-link", "can:virtual:x"], "--port-base"),
         "unknown rule": (["--robot-id", "3", "--model", "rule:flock"], "rules: rule:aggregation, rule:chain, rule:dispersion, rule:square_lattice"),

@@ -132,7 +132,7 @@ def test_link_plan_agrees_with_the_runtime_defaults():
         (dict(task="square_lattice", n_robots=7), "7 is prime"),
         (dict(n_robots=500), "2..200"),
         (dict(link="serial"), "valid: mavlink, can"),
-        (dict(link="can", signing_key=KEY), "MAVLink only"),
+        (dict(link="can", signing_key=b"short"), "must be 32 bytes"),
         (dict(cut_links=((9, 1),)), "robot id 1..4"),
         (dict(relay=False, lockstep=True), "lockstep needs the bridge as the radio"),
         (dict(relay=False, faults="mild"), "only the bridge's radio"),
