@@ -50,6 +50,7 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_write_text, check_output_path
 from runtime.links import LinkError, open_link
+from runtime.protocol import SIL_HOST
 from sim_bridge.sil.config import BridgeConfig, LinkPlan
 from sim_bridge.sil.processes import GRACE_S, Child, ChildProcesses
 from sim_bridge.sil.report import (
@@ -183,7 +184,7 @@ def _probe_links(plan: LinkPlan, n: int) -> None:
         for port in plan.ports(n):
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
                 try:
-                    sock.bind(("127.0.0.1", port))
+                    sock.bind((SIL_HOST, port))
                 except OSError as exc:
                     raise LinkError(
                         f"UDP port {port} (robot {port - plan.port_base}'s firmware link) is already in use "
@@ -211,7 +212,7 @@ def free_port_base(n_robots: int, *, low: int = 20000, high: int = 60000, attemp
             for k in range(1, n_robots + 1):
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 socks.append(s)
-                s.bind(("127.0.0.1", base + k))
+                s.bind((SIL_HOST, base + k))
             return base
         except OSError:
             continue
