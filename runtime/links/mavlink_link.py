@@ -33,8 +33,9 @@ Each record is sent as one datagram holding all its MAVLink frames (a SensorFram
   pins it: no other address takes it over while the pinned peer keeps talking.  A
   restarted peer (a new address) re-pins with a frame that would itself have pinned and
   comes from the same system and component, once the pinned address has sent no such
-  frame for longer than :data:`~runtime.protocol.MAVLINK_PEER_REPIN_SILENCE_S`.  Refused
-  moves are counted in :attr:`MavlinkLink.peer_moves_refused`.
+  frame for longer than :data:`~runtime.protocol.MAVLINK_PEER_REPIN_SILENCE_S`
+  (:class:`~runtime.links.mavlink_udp.PeerPin`).  Refused moves are counted in
+  :attr:`MavlinkLink.peer_moves_refused`.
 
 Timeouts the protocol relies on (``docs/protocol_mavlink.md``): the firmware stops its
 wheels when no WheelCommand arrived for 0.5 s; the runtime sends a stop command when no
@@ -50,7 +51,6 @@ import importlib
 import logging
 import select
 import socket
-import struct
 import threading
 import time
 from collections.abc import Callable
@@ -63,8 +63,9 @@ from runtime.errors import ConfigError, UnknownNameError
 from runtime.links.base import Link, LinkBusy, LinkClosedError, LinkError, MalformedFrame, RejectedFrame
 from runtime.links.mavlink_codec import CodecCounters, Decoded, MavlinkCodec, SequenceGap
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig, load_signing_key, process_replay_guard
+from runtime.links.mavlink_udp import PeerPin, open_udp_socket
 from runtime.messages import Record, Role
-from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES, MAVLINK_PEER_REPIN_SILENCE_S
+from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES
 
 __all__ = ["MavlinkLink", "MavlinkAddress", "parse_mavlink_address", "ADDRESS_FORMS"]
 
@@ -130,10 +131,9 @@ class MavlinkLink(Link):
     """MAVLink 2 link (see the module docstring for addresses and options).
 
     Extra attributes: :attr:`codec` (its :class:`CodecCounters` in ``codec.counters``),
-    :attr:`peer` (where datagrams go), :attr:`peer_identity` (udpin: the (system id,
-    component id) the pinned peer speaks as), :attr:`peer_moves_refused` (udpin: datagrams
-    that would have moved the reply address but found the pinned peer alive),
-    :attr:`local_address` (the bound UDP address).
+    :attr:`peer` (where datagrams go), :attr:`peer_pin` (udpin: the
+    :class:`~runtime.links.mavlink_udp.PeerPin` choosing it; :attr:`peer_identity` and
+    :attr:`peer_moves_refused` read it), :attr:`local_address` (the bound UDP address).
     """
 
     scheme = "mavlink"
@@ -182,10 +182,9 @@ class MavlinkLink(Link):
         self._lose_next = 0
         self._sock: socket.socket | None = None
         self._serial: Any = None
-        self.peer: tuple[Any, ...] | None = None
-        self.peer_identity: tuple[int, int] | None = None
-        self.peer_moves_refused = 0
-        self._peer_heard_s = -float("inf")
+        self._peer: tuple[Any, ...] | None = None  # where a udpout/udpbcast/mcast link sends
+        #: udpin: the rule choosing where replies go (None for the other kinds)
+        self.peer_pin: PeerPin | None = None
         self.local_address: tuple[Any, ...] | None = None
         try:
             if kind == "serial":
@@ -197,81 +196,12 @@ class MavlinkLink(Link):
             raise
 
     # ---- opening ---------------------------------------------------------------------------
-    def _resolve(self, host: str, port: int) -> tuple[int, tuple[Any, ...]]:
-        try:
-            infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-        except socket.gaierror as exc:
-            raise LinkError(f"{self.address}: cannot resolve host {host!r}: {exc.strerror}") from None
-        family, _, _, _, sockaddr = infos[0]
-        return family, sockaddr
-
     def _open_udp(self, kind: str, interface: str | None) -> None:
         addr = self.parsed_address
-        family, sockaddr = self._resolve(addr.host, addr.port)
-        sock = socket.socket(family, socket.SOCK_DGRAM)
-        try:
-            if kind == "udpin":
-                self._bind(sock, sockaddr)
-            elif kind == "udpout":
-                self._bind(sock, ("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
-                try:
-                    sock.connect(sockaddr)  # the kernel now drops datagrams from any other address
-                except OSError as exc:
-                    raise LinkError(f"{self.address}: cannot reach {addr.host}:{addr.port}: {exc.strerror or exc}") from None
-                self.peer = sockaddr
-            elif kind == "udpbcast":
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-                self._share_port(sock)
-                self._bind(sock, ("", addr.port))
-                self.peer = sockaddr
-            else:  # mcast
-                if family != socket.AF_INET:
-                    raise LinkError(f"{self.address}: multicast needs an IPv4 group address")
-                self._share_port(sock)
-                group = socket.inet_aton(sockaddr[0])
-                iface = socket.inet_aton(interface or "0.0.0.0")
-                try:
-                    self._bind(sock, (sockaddr[0], addr.port))  # only this group's datagrams (Linux, BSD)
-                except LinkError:
-                    self._bind(sock, ("", addr.port))
-                try:
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, struct.pack("4s4s", group, iface))
-                except OSError as exc:
-                    reason = exc.strerror or exc
-                    raise LinkError(f"{self.address}: cannot join multicast group {sockaddr[0]}: {reason}") from None
-                sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)  # processes on one host hear each other
-                sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
-                if interface:
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
-                self.peer = (sockaddr[0], addr.port)
-            sock.setblocking(False)
-        except BaseException:
-            sock.close()
-            raise
-        self._sock = sock
-        self.local_address = sock.getsockname()
-
-    @staticmethod
-    def _share_port(sock: socket.socket) -> None:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        if hasattr(socket, "SO_REUSEPORT"):
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-            except OSError:
-                pass
-
-    def _bind(self, sock: socket.socket, sockaddr: tuple[Any, ...]) -> None:
-        try:
-            sock.bind(sockaddr)
-        except OSError as exc:
-            port = sockaddr[1]
-            if exc.errno == errno.EADDRINUSE:
-                raise LinkError(f"{self.address}: port {port} is already in use") from None
-            if exc.errno == errno.EADDRNOTAVAIL:
-                raise LinkError(f"{self.address}: address {sockaddr[0]!r} is not on this host") from None
-            if exc.errno == errno.EACCES:
-                raise LinkError(f"{self.address}: no permission to bind port {port}") from None
-            raise LinkError(f"{self.address}: cannot bind {sockaddr[0]}:{port}: {exc.strerror or exc}") from None
+        self._sock, self._peer = open_udp_socket(kind, addr.host, addr.port, interface=interface, name=self.address)
+        self.local_address = self._sock.getsockname()
+        if kind == "udpin":
+            self.peer_pin = PeerPin(self.address)
 
     def _open_serial(self) -> None:
         try:
@@ -405,38 +335,10 @@ class MavlinkLink(Link):
                 return True  # ICMP port-unreachable from an earlier send: nothing to read
             raise LinkError(f"{self.address}: receive failed: {exc.strerror or exc}") from None
         items = self.codec.feed(data)
-        if self.parsed_address.kind == "udpin" and self.codec.last_feed_peer is not None:
-            self._learn_peer(source, self.codec.last_feed_peer)
+        if self.peer_pin is not None and self.codec.last_feed_peer is not None:
+            self.peer_pin.heard(source, self.codec.last_feed_peer)
         self._queue.extend(items)
         return True
-
-    def _learn_peer(self, source: tuple[Any, ...], identity: tuple[int, int]) -> None:
-        """udpin: a datagram from ``source`` held a verified frame of the peer we answer, speaking as ``identity``.
-
-        The first such sender is pinned; the pin moves only to a sender of the same identity,
-        and only once the pinned address has been silent (no such frame) for longer than
-        MAVLINK_PEER_REPIN_SILENCE_S (see the module docstring).
-        """
-        now = time.monotonic()
-        if self.peer is None:
-            self.peer, self.peer_identity, self._peer_heard_s = source, identity, now
-            log.debug("%s: peer %s pinned (system %d component %d)", self.address, source, *identity)
-            return
-        if identity != self.peer_identity:
-            self.peer_moves_refused += int(source != self.peer)
-            return
-        if source == self.peer:
-            self._peer_heard_s = now
-            return
-        silent_s = now - self._peer_heard_s
-        if silent_s <= MAVLINK_PEER_REPIN_SILENCE_S:
-            self.peer_moves_refused += 1
-            if self.peer_moves_refused == 1 or self.peer_moves_refused % 100 == 0:
-                log.warning("%s: %s speaks as the peer, which talks from %s: not followed (%d refused so far)",
-                            self.address, source, self.peer, self.peer_moves_refused)
-            return
-        log.info("%s: peer moved from %s to %s after %.1f s of silence", self.address, self.peer, source, silent_s)
-        self.peer, self._peer_heard_s = source, now
 
     def _read_serial(self, timeout_s: float) -> bool:
         ser = self._serial
@@ -477,6 +379,21 @@ class MavlinkLink(Link):
     @property
     def counters(self) -> CodecCounters:
         return self.codec.counters
+
+    @property
+    def peer(self) -> tuple[Any, ...] | None:
+        """Where datagrams go: the address given (udpout, udpbcast, mcast) or the pinned peer (udpin)."""
+        return self.peer_pin.address if self.peer_pin is not None else self._peer
+
+    @property
+    def peer_identity(self) -> tuple[int, int] | None:
+        """udpin: the (system id, component id) the pinned peer speaks as."""
+        return self.peer_pin.identity if self.peer_pin is not None else None
+
+    @property
+    def peer_moves_refused(self) -> int:
+        """udpin: datagrams from another address that would have moved the reply address."""
+        return self.peer_pin.moves_refused if self.peer_pin is not None else 0
 
     @property
     def robot_id(self) -> int | None:

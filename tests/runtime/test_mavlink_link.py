@@ -38,7 +38,9 @@ from runtime.links.mavlink_framer import parse_message
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig
 from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
 from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
+from runtime.protocol import MAVLINK_PEER_REPIN_SILENCE_S
 from tests.runtime.link_pairs_mavlink import make_udp_pair
+from tests.support.fakes import FakeClock
 from tests.support.network import free_udp_port
 from tests.support.wire import build_mavlink_frame, split_mavlink_frames
 
@@ -581,10 +583,9 @@ def test_udpin_learns_its_reply_address_only_from_the_peer_its_role_talks_to(rol
             link.close()
 
 
-def test_a_restarted_peer_re_pins_only_after_the_pinned_one_fell_silent(udp, monkeypatch) -> None:
-    from runtime.links import mavlink_link
-
-    monkeypatch.setattr(mavlink_link, "MAVLINK_PEER_REPIN_SILENCE_S", 0.3)  # the rule, on a short clock
+def test_a_restarted_peer_re_pins_only_after_the_pinned_one_fell_silent(udp) -> None:
+    assert udp.runtime.peer_pin.silence_s == MAVLINK_PEER_REPIN_SILENCE_S
+    udp.runtime.peer_pin.silence_s = 0.3  # the rule, on a short clock
     genuine = udp.runtime.peer
     restarted = open_link(f"mavlink:udpout:127.0.0.1:{udp.runtime.local_address[1]}", robot_id=ROBOT, role="firmware")
     other = MavlinkCodec("firmware", 4)  # another robot's firmware: never this link's peer
@@ -680,3 +681,23 @@ def test_the_worst_datagram_costs_no_more_than_a_few_valid_sensor_frames() -> No
     for name, hostile in (("65 KB of 0xFD", b"\xfd" * 65507), ("1472 bytes of 0xFD", b"\xfd" * 1472),
                           ("bad-CRC frames", false_starts[:1472])):
         assert best_s(hostile) < 3 * valid, name
+
+
+def test_the_peer_pin_moves_only_to_the_same_identity_after_the_silence() -> None:
+    from runtime.links.mavlink_udp import PeerPin
+
+    clock = FakeClock(100.0)
+    pin = PeerPin("test", silence_s=1.0, monotonic=clock)
+    a, b = ("10.0.0.1", 1), ("10.0.0.2", 2)
+    pin.heard(a, (ROBOT, 191))
+    clock.advance(0.9)
+    pin.heard(b, (ROBOT, 191))  # a is 0.9 s silent: still its seat
+    assert (pin.address, pin.moves_refused) == (a, 1)
+    pin.heard(a, (ROBOT, 191))
+    clock.advance(1.01)
+    pin.heard(b, (4, 191))  # silent long enough, but another identity
+    assert (pin.address, pin.moves_refused) == (a, 2)
+    pin.heard(b, (ROBOT, 191))
+    assert pin.address == b and pin.identity == (ROBOT, 191)
+    pin.heard(a, (ROBOT, 191))  # the old address just came back: b talks, so no
+    assert pin.address == b and pin.moves_refused == 3

@@ -16,12 +16,15 @@ Modules (everything is also importable from ``tests.support`` itself):
 * :mod:`tests.support.processes`  :class:`Processes` a test starts and the leak check
   (:func:`tagged_processes`, :func:`assert_nothing_left_behind`);
 * :mod:`tests.support.rig`        the SIL / HIL rig: :class:`Rig`, :func:`firmware`,
-  :func:`observe_sensor_frames`.
+  :func:`observe_sensor_frames`;
+* :mod:`tests.support.attacks`    the security suite's instruments: :class:`AttackWindow` (a rogue
+  run inside a SIL episode, the runtimes' counters before and during it), :func:`udp_ports_of`.
 
 Conftest modules hold only fixtures and pytest hooks; they call into this package.
 Nothing here imports torch, pybullet or the simulator at import time.
 """
 
+from tests.support.attacks import AttackWindow, udp_ports_of
 from tests.support.fakes import FakeClock
 from tests.support.keys import PRIVATE_FILE_MODE, write_key_file
 from tests.support.links import LinkRecorder, memory_link
@@ -48,6 +51,8 @@ from tests.support.rig import Firmware, Rig, firmware, observe_sensor_frames
 from tests.support.wire import split_mavlink_frames
 
 __all__ = [
+    "AttackWindow",
+    "udp_ports_of",
     "FakeClock",
     "PRIVATE_FILE_MODE",
     "write_key_file",

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -20,6 +19,7 @@ from pathlib import Path
 
 from runtime.links import open_link
 from runtime.messages import Heartbeat, Role, SensorFrame
+from tests.support.keys import write_key_file
 from tests.support.logs import read_jsonl
 from tests.support.processes import Processes, UsedPorts
 
@@ -27,6 +27,8 @@ __all__ = ["Rig", "Firmware", "firmware", "observe_sensor_frames"]
 
 #: how long the bridge process may take to report ``ready``
 BRIDGE_READY_TIMEOUT_S = 60.0
+#: how often :func:`observe_sensor_frames` says hello to the firmware
+OBSERVER_HELLO_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -82,10 +84,7 @@ def firmware(rig: Rig, processes: Processes, used: UsedPorts, tmp_path: Path, *,
 
     base = free_port_base(n_robots)
     used.ports += [base + k for k in range(1, n_robots + 1)]
-    key_file = None
-    if signing:
-        key_file = tmp_path / "swarm.key"
-        key_file.write_bytes(os.urandom(32))
+    key_file = write_key_file(tmp_path / "swarm.key") if signing else None
     summary = tmp_path / "bridge.json"
     ticks = tmp_path / "bridge-ticks.jsonl"
     argv = [sys.executable, "-m", "sim_bridge.sil.cli", "--task", "dispersion", "--robots", str(n_robots),
@@ -110,8 +109,9 @@ def firmware(rig: Rig, processes: Processes, used: UsedPorts, tmp_path: Path, *,
 def observe_sensor_frames(address: str, robot_id: int, key: Path | None, seconds: float) -> list[SensorFrame]:
     """Take the runtime's seat on the link for ``seconds`` and record the robot's SensorFrames.
 
-    A heartbeat goes out every half second, because a ``udpin`` firmware replies to
-    whoever spoke last.
+    A heartbeat goes out every :data:`OBSERVER_HELLO_S`: a ``udpin`` firmware replies to the
+    peer it pinned and moves to a new one only once the pinned one has been silent for
+    ``MAVLINK_PEER_REPIN_SILENCE_S``, so the observer takes the seat as soon as it frees.
     """
     options: dict[str, object] = {"robot_id": robot_id, "role": "runtime"}
     if key is not None:
@@ -123,7 +123,7 @@ def observe_sensor_frames(address: str, robot_id: int, key: Path | None, seconds
         while time.monotonic() < end:
             if time.monotonic() >= next_hello:
                 link.send(Heartbeat(robot_id=robot_id, seq=0, role=Role.RUNTIME))
-                next_hello = time.monotonic() + 0.5
+                next_hello = time.monotonic() + OBSERVER_HELLO_S
             record = link.recv(0.05)
             if isinstance(record, SensorFrame):
                 frames.append(record)
