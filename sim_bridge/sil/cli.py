@@ -231,9 +231,7 @@ def sil_main(argv: list[str] | None = None) -> int:
                                        config.neighbour_link])
     except SwarmError:
         exposed = []  # the preflight refuses this configuration with its own message
-    if exposed and config.signing_key_file is None:
-        log.warning("INSECURE: this SIL run's links %s reach other machines and are not signed "
-                    "(give --signing-key-file to sign them)", ", ".join(exposed))
+    unsigned_exposed = exposed if config.signing_key_file is None else []  # warned at the first tick, once
 
     stopped_by: list[int] = []
     runs: list[SilRun] = []
@@ -248,6 +246,10 @@ def sil_main(argv: list[str] | None = None) -> int:
         runs[0].interrupt()  # the run stops its processes, then raises KeyboardInterrupt
 
     def on_tick(line: dict[str, Any]) -> None:
+        if unsigned_exposed:  # after the preflight: a refused run prints its one line and nothing else
+            log.warning("INSECURE: this SIL run's links %s reach other machines and are not signed "
+                        "(give --signing-key-file to sign them)", ", ".join(unsigned_exposed))
+            unsigned_exposed.clear()
         if args.verbose:
             print(f"tick {line['tick']:5d}  D_T/n {line['discrepancy_per_robot']:8.3f}  answered {line['answered']}/{line['live']}",
                   flush=True)
