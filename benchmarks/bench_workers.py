@@ -7,7 +7,7 @@ transitions / 7):
 * ``1 process``      -- ``swarm-train`` as it is (``Trainer``, one core);
 * ``N workers``      -- ``swarm-train --workers N``: N actor processes, the learner here, the
   preset's 1 update per env step held (``training.distributed``'s replay-ratio rule);
-* ``N workers, free`` -- the same with the actors never held (``max_update_lag`` infinite): what the
+* ``N workers, free`` -- the same with the actors never held (``max_owed_updates`` infinite): what the
   actors can deliver when the replay ratio is allowed to fall.  ``swarm-train`` does not run
   this way; it shows where the limit is.
 
@@ -102,7 +102,7 @@ def main() -> None:
         n = args.workers
         held = WorkerConfig(workers=n)
         rows.append((f"{n} workers", measure(lambda: DistributedTrainer(config, out / "held", workers=held), args.seconds)))
-        free = WorkerConfig(workers=n, max_update_lag=math.inf)
+        free = WorkerConfig(workers=n, max_owed_updates=math.inf)
         rows.append((f"{n} workers, free", measure(lambda: DistributedTrainer(config, out / "free", workers=free),
                                                    args.seconds)))
     base_steps, base_updates = rows[0][1]

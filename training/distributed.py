@@ -34,11 +34,13 @@ Replay ratio (the preset's ``updates_per_step``, U): every environment step that
 learner once the replay holds its warm-up (as the runner: a batch, or
 ``min_replay_before_learning``) earns U learner updates.  The learner makes an update while it
 owes at least one, so it never runs ahead of the data (slow actors make it wait), and it reads
-new chunks only while it owes at most ``max_update_lag`` updates (a slow learner leaves the
-actors' bounded queues full, and they wait).  Updates therefore stay within ``max_update_lag``
-of U x environment steps, and a stage's owed updates are made before the next stage starts.
-With a learner slower than the actors (batch 128 on one core: ~100 updates/s against ~2,000 env
-steps/s per actor), holding the ratio means the learner sets the pace, as in one process.
+new chunks only while it owes at most ``max_owed_updates`` updates (a slow learner leaves the
+actors' bounded queues full, and they wait).  Updates therefore stay within ``max_owed_updates``
+(plus the chunks read at once) of U x environment steps, and a stage's owed updates are made
+before the next stage starts.  With a learner slower than the actors (batch 128 on one core:
+100-150 updates/s against ~2,000 env steps/s per actor), holding the ratio means the learner
+sets the pace, as in one process: workers then gain only the time the learner no longer spends
+stepping the world (``benchmarks/bench_workers.py``).
 """
 
 from __future__ import annotations
@@ -78,7 +80,7 @@ class WorkerConfig:
     chunk_env_steps: int = 16  # environment steps an actor sends at once
     queue_chunks_per_worker: int = 2  # chunks an actor may have waiting for the learner
     tickets_per_worker: int = 2  # the episode an actor plays and the next one, so it never waits between them
-    max_update_lag: float | None = None  # updates owed before actors wait; None: U x chunk_env_steps x workers
+    max_owed_updates: float | None = None  # updates owed before actors wait; None: U x chunk_env_steps x workers
 
     def __post_init__(self) -> None:
         if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
@@ -91,8 +93,8 @@ class WorkerConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ConfigError(f"{name} must be an integer >= 1; got {value!r}")
-        if self.max_update_lag is not None and not self.max_update_lag >= 1.0:
-            raise ConfigError(f"max_update_lag must be >= 1 update or None; got {self.max_update_lag}")
+        if self.max_owed_updates is not None and not self.max_owed_updates >= 1.0:
+            raise ConfigError(f"max_owed_updates must be >= 1 update or None; got {self.max_owed_updates}")
 
 
 class ReplayRatio:
@@ -173,7 +175,7 @@ class DistributedTrainer(Trainer):
         try:
             pool = self._open_pool()
             self._in_flight = {worker: [] for worker in range(1, pool.workers + 1)}
-            lag = self.worker_config.max_update_lag
+            lag = self.worker_config.max_owed_updates
             if lag is None:
                 lag = float(cfg.runner.updates_per_step * self.worker_config.chunk_env_steps * pool.workers)
             self._ratio = ReplayRatio(cfg.runner.updates_per_step, lag)
