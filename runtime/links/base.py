@@ -15,7 +15,10 @@ implements three private hooks:
     release OS resources (called once).
 
 A transport may also report lost frames it detected (sequence gaps) through
-``self._count_dropped(k)``.
+``self._count_dropped(k)``, and may pack several records into one transmission by
+overriding ``_send_records(records)`` (the hook behind :meth:`Link.send_many`; the default
+sends them one by one; an override counts what it sent and dropped with
+``self._count_sent(k)`` / ``self._count_dropped(k)``).
 
 The base owns: the monotonic-clock timeout loop, closed-link checks, the optional
 receive filter, and :class:`LinkStats`.
@@ -26,7 +29,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from runtime.errors import SwarmError
@@ -113,8 +116,21 @@ class Link:
             self._count_dropped(1)
             log.debug("%s: frame dropped, transmit buffer full: %s", self.address, exc)
             return
-        with self._stats_lock:
-            self.stats.sent += 1
+        self._count_sent(1)
+
+    def send_many(self, records: Iterable[Record]) -> None:
+        """Transmit ``records`` in order, in as few transmissions as the transport allows.
+
+        What each receiver gets is what one :meth:`send` per record would give it, in the
+        same order; only the packing differs (MAVLink over UDP puts several records' frames
+        in one datagram, so that datagram arrives or is lost whole).  Counted per record in
+        :attr:`stats` as :meth:`send` counts; a full transmit buffer drops (and counts) the
+        records of that transmission.  Raises what :meth:`send` raises.
+        """
+        self._check_open()
+        batch = list(records)
+        if batch:
+            self._send_records(batch)
 
     def recv(self, timeout_s: float | None = 0.0) -> Record | None:
         """Next wanted record, or ``None`` if none arrived within ``timeout_s`` (None = wait forever)."""
@@ -200,6 +216,11 @@ class Link:
         if self._closed:
             raise LinkClosedError(f"link {self.address} is closed")
 
+    def _count_sent(self, records: int) -> None:
+        if records > 0:
+            with self._stats_lock:
+                self.stats.sent += records
+
     def _count_dropped(self, frames: int) -> None:
         if frames > 0:
             with self._stats_lock:
@@ -208,6 +229,11 @@ class Link:
     # ---- hooks ---------------------------------------------------------------------------
     def _send_record(self, record: Record) -> None:
         raise NotImplementedError
+
+    def _send_records(self, records: list[Record]) -> None:
+        """Transmit several records (:meth:`send_many`); the default sends each on its own."""
+        for record in records:
+            self.send(record)
 
     def _recv_record(self, timeout_s: float | None) -> Record | None:
         raise NotImplementedError

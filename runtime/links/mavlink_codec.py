@@ -11,7 +11,9 @@ robot, what it sends and what it delivers; the mechanics are three pieces beside
 * :mod:`~runtime.links.mavlink_mapping` -- records <-> messages, units and signs.
 
 Signing is :mod:`~runtime.links.mavlink_signing`.  ``docs/protocol_mavlink.md`` is the
-specification.  MAVLink 2 is pinned by construction: the generated dialect module
+specification.  A NeighbourState's frame is packed once per process (:class:`FrameTemplates`)
+and only its header seq, CRC and signature are redone by each link that sends it: a bridge
+relays every state to up to n - 1 runtimes, each link with its own sequence and signing.  MAVLink 2 is pinned by construction: the generated dialect module
 (:mod:`runtime.links.dialect.swarm`, wire protocol 2.0) is used directly, never through
 ``mavutil`` or the ``MAVLINK20``/``MAVLINK_DIALECT`` environment variables.
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import struct
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,7 +39,15 @@ from runtime.errors import ConfigError
 from runtime.links.base import MalformedFrame, RejectedFrame
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_assembly import PART_MESSAGE_IDS, SensorFrameAssembler
-from runtime.links.mavlink_framer import MAGIC_V2, MavlinkFramer, ParseLimitExceeded, message_id, parse_message
+from runtime.links.mavlink_framer import (
+    CRC_LEN,
+    MAGIC_V2,
+    MavlinkFramer,
+    ParseLimitExceeded,
+    frame_crc,
+    message_id,
+    parse_message,
+)
 from runtime.links.mavlink_mapping import (
     COMPONENT_FIRMWARE,
     COMPONENT_NEIGHBOUR,
@@ -57,7 +68,10 @@ from runtime.messages import (
     WheelCommand,
 )
 
-__all__ = ["MAVLINK_ROLES", "SequenceGap", "CodecCounters", "MavlinkCodec", "Decoded"]
+__all__ = [
+    "MAVLINK_ROLES", "SequenceGap", "CodecCounters", "MavlinkCodec", "Decoded", "FrameTemplates",
+    "process_frame_templates",
+]
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +132,71 @@ class CodecCounters:
 
 Decoded = Record | MalformedFrame | RejectedFrame | SequenceGap
 
+_NEIGHBOUR_CRC_EXTRA = dialect.MAVLink_swarm_neighbour_state_message.crc_extra
+_SEQ_BYTE = 4  # offset of the header seq in a MAVLink 2 frame
+_POSE_BYTES = struct.Struct("<3d")
+
+
+class FrameTemplates:
+    """NeighbourState frames packed once, for every link of the process that sends the same state.
+
+    A bridge relays each robot's NeighbourState to up to n - 1 runtimes, each on its own link:
+    n(n - 1) sends a tick.  The frame is the same on every link but for the header seq, the
+    CRC and (signed) the signature, so the state is mapped and packed once (header seq 0,
+    unsigned) and each link patches in its own seq and redoes the CRC, or signs: the bytes
+    on the wire are exactly those of packing it from scratch.  Keyed by a scope (the contract
+    and the sending component, :meth:`scope`) and the record itself (records are frozen and
+    compare by value; the pose's own bytes too, since -0.0 == 0.0 but packs to other bytes);
+    at most ``capacity`` templates, the oldest out first.  Thread-safe.
+    """
+
+    def __init__(self, capacity: int = 4096) -> None:
+        if capacity < 1:
+            raise ConfigError(f"capacity must be at least 1; got {capacity!r}")
+        self.capacity = capacity
+        self.hits = 0
+        self.misses = 0
+        self._frames: dict[tuple[int, NeighbourState, bytes], bytes] = {}
+        self._scopes: dict[tuple[Contract, int], int] = {}
+        self._lock = threading.Lock()
+
+    def scope(self, contract: Contract, component_id: int) -> int:
+        """A small key for what, besides the record, decides a frame's bytes (the contract's units, the sender)."""
+        with self._lock:
+            return self._scopes.setdefault((contract, component_id), len(self._scopes))
+
+    @staticmethod
+    def _key(scope: int, state: NeighbourState) -> tuple[int, NeighbourState, bytes]:
+        return scope, state, _POSE_BYTES.pack(*state.pose)
+
+    def get(self, scope: int, state: NeighbourState) -> bytes | None:
+        key = self._key(scope, state)
+        with self._lock:
+            frame = self._frames.get(key)
+            if frame is None:
+                self.misses += 1
+            else:
+                self.hits += 1
+            return frame
+
+    def put(self, scope: int, state: NeighbourState, frame: bytes) -> None:
+        key = self._key(scope, state)
+        with self._lock:
+            if len(self._frames) >= self.capacity:
+                self._frames.pop(next(iter(self._frames)))
+            self._frames[key] = frame
+
+    def __len__(self) -> int:
+        return len(self._frames)
+
+
+_PROCESS_FRAME_TEMPLATES = FrameTemplates()
+
+
+def process_frame_templates() -> FrameTemplates:
+    """The :class:`FrameTemplates` every codec of this process shares unless given its own."""
+    return _PROCESS_FRAME_TEMPLATES
+
 
 def _parse_role(value: Role | str) -> Role:
     try:
@@ -145,6 +224,8 @@ class MavlinkCodec:
 
     A bridge may be given a ``robot_id``: it then answers only that robot's runtime (see
     :meth:`answers_to`), as the bridge's link for one robot's firmware does.
+    ``frame_templates``: where NeighbourState frames packed once are kept (default: the
+    process's, :func:`process_frame_templates`).
     """
 
     def __init__(
@@ -158,6 +239,7 @@ class MavlinkCodec:
         clock: Callable[[], float] = time.time,
         monotonic: Callable[[], float] = time.monotonic,
         replay_guard: ReplayGuard | None = None,
+        frame_templates: FrameTemplates | None = None,
     ) -> None:
         self.role = _parse_role(role)
         if robot_id is None and self.role.needs_robot_id:
@@ -191,6 +273,8 @@ class MavlinkCodec:
         # packs every frame (its srcSystem and seq are set per frame)
         self._packer = dialect.MAVLink(None, srcSystem=robot_id or 0, srcComponent=self.component_id)
         self._tx_seq: dict[int, int] = {}
+        self._templates = frame_templates if frame_templates is not None else process_frame_templates()
+        self._template_scope = self._templates.scope(contract, self.component_id)
         self._rx_seq: dict[tuple[int, int], int] = {}
         #: (system id, component id) of the first frame of the last :meth:`feed` that passed
         #: CRC and signature and comes from the peer this end answers (:meth:`answers_to`);
@@ -204,13 +288,34 @@ class MavlinkCodec:
         Raises :class:`MessageError` for a record this link cannot carry (another robot's
         record on a per-robot link; a time outside the 32-bit millisecond range).
         """
+        return b"".join(self.encode_frames(record))
+
+    def encode_frames(self, record: Record) -> list[bytes]:
+        """The frames of one record, in sending order (what :meth:`encode` joins); raises as it does."""
         sysid = record.robot_id
         if self.robot_id is not None and self.role is not Role.BRIDGE and sysid != self.robot_id:
             raise MessageError(
                 f"this {self.role.label} link speaks for robot {self.robot_id}; "
                 f"{type(record).__name__} is for robot {sysid}"
             )
-        return b"".join(self._frame(msg, sysid) for msg in self.mapper.messages(record))
+        if isinstance(record, NeighbourState):
+            return [self._neighbour_frame(record, sysid)]
+        return [self._frame(msg, sysid) for msg in self.mapper.messages(record)]
+
+    def _neighbour_frame(self, state: NeighbourState, sysid: int) -> bytes:
+        """A NeighbourState's frame from its template (:class:`FrameTemplates`): this link's seq, CRC, signature."""
+        template = self._templates.get(self._template_scope, state)
+        if template is None:
+            (msg,) = self.mapper.messages(state)
+            template = self._pack(msg, sysid, 0)
+            self._templates.put(self._template_scope, state, template)
+        frame = bytearray(template)
+        frame[_SEQ_BYTE] = self._tx_seq.get(sysid, 0)
+        self._tx_seq[sysid] = (frame[_SEQ_BYTE] + 1) % 256
+        if self._signer is not None:
+            return self._signer.sign(frame, _NEIGHBOUR_CRC_EXTRA)  # sets the SIGNED flag and redoes the CRC
+        frame[-CRC_LEN:] = frame_crc(frame[1:-CRC_LEN], _NEIGHBOUR_CRC_EXTRA).to_bytes(CRC_LEN, "little")
+        return bytes(frame)
 
     def quantise(self, record: Record) -> Record:
         """``record`` exactly as a receiver decodes it: see :meth:`MavlinkMapper.quantise`."""
@@ -224,18 +329,23 @@ class MavlinkCodec:
         return self._frame(msg, sysid)
 
     def _frame(self, msg: Any, sysid: int) -> bytes:
-        packer = self._packer
-        packer.srcSystem = sysid
-        packer.srcComponent = self.component_id
-        packer.seq = self._tx_seq.get(sysid, 0)
-        try:
-            frame = msg.pack(packer)
-        except (struct.error, OverflowError, TypeError, ValueError) as exc:
-            raise MessageError(f"{msg.get_type()} cannot be packed: {exc}") from None
-        self._tx_seq[sysid] = (packer.seq + 1) % 256
+        seq = self._tx_seq.get(sysid, 0)
+        frame = self._pack(msg, sysid, seq)
+        self._tx_seq[sysid] = (seq + 1) % 256
         if self._signer is not None:
             frame = self._signer.sign(frame, msg.crc_extra)
         return frame
+
+    def _pack(self, msg: Any, sysid: int, seq: int) -> bytes:
+        """One unsigned frame of ``msg`` from ``sysid`` and this end's component with header seq ``seq``."""
+        packer = self._packer
+        packer.srcSystem = sysid
+        packer.srcComponent = self.component_id
+        packer.seq = seq
+        try:
+            return msg.pack(packer)
+        except (struct.error, OverflowError, TypeError, ValueError) as exc:
+            raise MessageError(f"{msg.get_type()} cannot be packed: {exc}") from None
 
     # ---- peers -----------------------------------------------------------------------------
     def answers_to(self, system_id: int, component_id: int) -> bool:

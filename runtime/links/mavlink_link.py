@@ -22,7 +22,11 @@ replay on all of them; give each simulated device its own when several share a p
 choice), ``contract``, ``accept`` (receive filter, as every link).
 
 Each record is sent as one datagram holding all its MAVLink frames (a SensorFrame is
-11 frames), so UDP loses or delivers a record whole.  Peers:
+11 frames), so UDP loses or delivers a record whole; :meth:`~runtime.links.base.Link.send_many`
+packs several records' frames into one datagram (never splitting a record), within
+:data:`~runtime.protocol.MAVLINK_MAX_DATAGRAM_BYTES` and
+:data:`~runtime.protocol.MAVLINK_MAX_FRAMES_PER_DATAGRAM`, the limits the receiving framer
+enforces.  Peers:
 
 * ``udpout`` connects its socket to host:port, so the kernel drops datagrams from any
   other address (an ICMP port-unreachable from a peer not yet listening costs nothing).
@@ -65,7 +69,7 @@ from runtime.links.mavlink_codec import CodecCounters, Decoded, MavlinkCodec, Se
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig, load_signing_key, process_replay_guard
 from runtime.links.mavlink_udp import PeerPin, open_udp_socket
 from runtime.messages import Record, Role
-from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES
+from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES, MAVLINK_MAX_FRAMES_PER_DATAGRAM
 
 __all__ = ["MavlinkLink", "MavlinkAddress", "parse_mavlink_address", "ADDRESS_FORMS"]
 
@@ -223,6 +227,45 @@ class MavlinkLink(Link):
                 self._lose_next -= 1  # encoded (header seqs used up), never transmitted
                 return
             self._transmit(data)
+
+    def _send_records(self, records: list[Record]) -> None:
+        """Records back to back, as many whole records per datagram as the receiver's limits allow.
+
+        Each record's frames take the header seqs one ``send`` each would give them; a full
+        buffer drops the records of that datagram (counted); a record that cannot be encoded
+        raises after the records before it went out.
+        """
+        with self._send_lock:
+            datagram: list[bytes] = []
+            size = frames = count = 0
+            try:
+                for record in records:
+                    encoded = self.codec.encode_frames(record)
+                    if self._lose_next:
+                        self._lose_next -= 1  # encoded (header seqs used up), never transmitted
+                        self._count_sent(1)
+                        continue
+                    more = sum(len(f) for f in encoded)
+                    if count and (size + more > MAVLINK_MAX_DATAGRAM_BYTES
+                                  or frames + len(encoded) > MAVLINK_MAX_FRAMES_PER_DATAGRAM):
+                        full, full_count = b"".join(datagram), count
+                        datagram, size, frames, count = [], 0, 0, 0  # before sending: a failure must not resend it
+                        self._transmit_counted(full, full_count)
+                    datagram += encoded
+                    size, frames, count = size + more, frames + len(encoded), count + 1
+            finally:
+                if count:
+                    self._transmit_counted(b"".join(datagram), count)
+
+    def _transmit_counted(self, data: bytes, records: int) -> None:
+        """Transmit one datagram of ``records`` records and count them sent, or dropped when the buffer is full."""
+        try:
+            self._transmit(data)
+        except LinkBusy as exc:
+            self._count_dropped(records)
+            log.debug("%s: %d records dropped, transmit buffer full: %s", self.address, records, exc)
+            return
+        self._count_sent(records)
 
     def send_message(self, message: Any) -> None:
         """Send any message of the swarm dialect (e.g. STATUSTEXT) with this link's ids and signing."""

@@ -14,8 +14,8 @@ uses, so sensing, faults, discrepancy and collisions agree) and, for robot id ``
 * :class:`Bridge` (here) -- the pacing: lockstep rounds or the real-time clock.
 
 Lockstep (deterministic, faster than real time), tick ``t``: SensorFrame(t) to every live
-robot; wait for every expected robot's NeighbourState(t); relay the deliveries of tick ``t``;
-send each robot the round marker ``Heartbeat(seq=t, role=BRIDGE)``; wait for every expected
+robot; wait for every expected robot's NeighbourState(t); relay the deliveries of tick ``t``
+and, last in each robot's batch, the round marker ``Heartbeat(seq=t, role=BRIDGE)``; wait for every expected
 WheelCommand(t); step.  A robot that misses ``answer_timeout_s`` holds still and is not waited
 for until heard again (a killed runtime costs one timeout; a restarted one rejoins).  Under the
 ``none`` fault profile the run equals the in-process :func:`training.evaluate.run_test` tick for
@@ -72,7 +72,8 @@ class Bridge:
         self.env: SwarmEnv | None = None
         self._profile = config.faults if isinstance(config.faults, FaultProfile) else load_fault_profile(config.faults)
         self._robots = FirmwareSet(0, self._open_robot_link)  # every robot's firmware, once open
-        self._radio = Radio(config.n_robots, self._profile.max_latency_ticks, lambda k, s: self._robots[k].send(s))
+        self._radio = Radio(config.n_robots, self._profile.max_latency_ticks,
+                            lambda k, records: self._robots[k].send_many(records))
         self._snap = CommandSnap(contract)
         self._record = EpisodeRecord(contract, config.settle_ticks, config.settle_distance_m)
         self._stop = threading.Event()
@@ -202,9 +203,7 @@ class Bridge:
             for r in live_robots:
                 r.send_frame(t, time_s, sensing, RobotStatus.OK)
             self._await(live_robots, lambda r: r.state_seq == t, "NeighbourState", t)
-            self._radio.relay_round(t, live, sensing)
-            for r in live_robots:
-                r.send_marker(t)
+            self._radio.relay_round(t, live, sensing, closing=lambda k: self._robots[k].marker(t))
             self._await(live_robots, lambda r: r.command is not None, "WheelCommand", t)
             commands = [r.command if live[k] else None for k, r in enumerate(self._robots)]
             for r in live_robots:

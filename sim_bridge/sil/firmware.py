@@ -20,7 +20,7 @@ import logging
 import math
 import selectors
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -81,8 +81,19 @@ class FirmwareEmulator:
     # ---- sending ----------------------------------------------------------------------------
     def send(self, record: Record) -> bool:
         """Send on the robot's link; a failure is counted and logged (rarely), never raised."""
+        return self.send_many((record,))
+
+    def send_many(self, records: Sequence[Record]) -> bool:
+        """Send several records in order, packed as the link allows (:meth:`runtime.links.Link.send_many`).
+
+        One wake-up of the runtime for the lot instead of one per record.  A failure is
+        counted once and logged (rarely), never raised.
+        """
         try:
-            self.link.send(record)
+            if len(records) == 1:
+                self.link.send(records[0])
+            else:
+                self.link.send_many(records)
             return True
         except LinkError as exc:
             self.send_errors += 1
@@ -108,8 +119,12 @@ class FirmwareEmulator:
         return self.send(Heartbeat(robot_id=self.robot_id, seq=seq, role=Role.FIRMWARE, status=self.status))
 
     def send_marker(self, t: int) -> bool:
+        """Send the lockstep round marker (:meth:`marker`)."""
+        return self.send(self.marker(t))
+
+    def marker(self, t: int) -> Heartbeat:
         """The lockstep round marker: "every neighbour state of tick t has been relayed, act now"."""
-        return self.send(Heartbeat(robot_id=self.robot_id, seq=t, role=Role.BRIDGE, status=RobotStatus.OK))
+        return Heartbeat(robot_id=self.robot_id, seq=t, role=Role.BRIDGE, status=RobotStatus.OK)
 
     # ---- receiving --------------------------------------------------------------------------
     def hear(self, now_s: float, tick: int, started: bool) -> None:

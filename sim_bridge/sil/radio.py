@@ -4,29 +4,33 @@ Runtimes send their NeighbourState on their firmware link; the bridge hands each
 :class:`Radio`, which relays it to the robots the world's fault model says receive it this tick
 (``sensing.delivered``: loss, range, failed robots), ``latency`` ticks late
 (``sensing.latency_ticks``; the state is held, its ``time_s`` stays the sender's, so the receiver
-sees its true age).  The relayed record keeps the sender's ``robot_id``.
+sees its true age).  The relayed record keeps the sender's ``robot_id``.  Only delivered
+(receiver, sender) pairs are relayed, so with a finite ``message_range_m`` nothing goes to a
+robot out of range; each receiver's relays of a round go out in one
+:meth:`~runtime.links.Link.send_many` (MAVLink packs them into few datagrams, and a
+NeighbourState's frame is packed once for all its receivers).
 
 Lockstep: the states of tick ``t`` are collected (:meth:`Radio.store`), then
 :meth:`Radio.relay_round` sends the deliveries of tick ``t`` -- each taken from the tick
-``t - latency`` history -- before the bridge sends the round marker.  Real time: each state is
+``t - latency`` history -- with the round marker last in each receiver's batch.  Real time: each state is
 routed as it arrives (:meth:`Radio.route`); undelayed ones go out at the end of the receive
 round (:meth:`Radio.flush`), delayed ones when their tick comes (:meth:`Radio.release`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from runtime.messages import NeighbourState
+from runtime.messages import NeighbourState, Record
 
 __all__ = ["Radio", "RadioStats"]
 
-#: send(receiver index, state) -> whether it went out
-Send = Callable[[int, NeighbourState], bool]
+#: send(receiver index, records in order) -> whether they went out
+Send = Callable[[int, Sequence[Record]], bool]
 
 
 @dataclass
@@ -74,9 +78,11 @@ class Radio:
         if lag:
             self.stats.held += 1
 
-    def _relay(self, receiver: int, state: NeighbourState) -> None:
-        if self._send(receiver, state):
-            self.stats.relayed += 1
+    def _relay(self, receiver: int, states: list[NeighbourState], closing: Record | None = None) -> None:
+        """Send one receiver its states (then ``closing``, if any) in one batch; count the states relayed."""
+        records: list[Record] = [*states, closing] if closing is not None else list(states)
+        if records and self._send(receiver, records):
+            self.stats.relayed += len(states)
 
     # ---- lockstep ---------------------------------------------------------------------------
     def begin_round(self, t: int) -> None:
@@ -89,10 +95,17 @@ class Radio:
         if states is not None:
             states[sender] = state
 
-    def relay_round(self, t: int, live: np.ndarray, sensing: Any) -> None:
-        """Send the deliveries of tick ``t`` (each from the history of tick ``t - latency``)."""
+    def relay_round(self, t: int, live: np.ndarray, sensing: Any,
+                    closing: Callable[[int], Record] | None = None) -> None:
+        """Send the deliveries of tick ``t`` (each from the history of tick ``t - latency``).
+
+        Receiver by receiver, senders in robot order, in one batch each; ``closing(i)``, if
+        given, is sent to every live robot ``i`` after its states, in the same batch (the
+        lockstep round marker).
+        """
         delivered = sensing.delivered & live[:, None] & live[None, :]
         self.count_offered(live, delivered)
+        outbox: dict[int, list[NeighbourState]] = {}
         receivers, senders = np.nonzero(delivered)
         for i, j in zip(receivers.tolist(), senders.tolist()):
             lag = int(sensing.latency_ticks[i, j])
@@ -102,7 +115,13 @@ class Radio:
                 self.stats.missing += 1
                 continue
             self._note_age(lag)
-            self._relay(i, state)
+            outbox.setdefault(i, []).append(state)
+        if closing is None:
+            for i, batch in outbox.items():
+                self._relay(i, batch)
+            return
+        for i in np.flatnonzero(live).tolist():
+            self._relay(i, outbox.get(i, []), closing(i))
 
     # ---- real time --------------------------------------------------------------------------
     def route(self, sender: int, state: NeighbourState, tick: int, live: np.ndarray, sensing: Any) -> None:
@@ -127,11 +146,13 @@ class Radio:
             return
         outbox, self._outbox = self._outbox, {}
         for i, states in outbox.items():
-            for state in states:
-                self._relay(i, state)
+            self._relay(i, states)
 
     def release(self, tick: int, live: np.ndarray) -> None:
         """Send the delayed states due at ``tick`` to the receivers still live."""
+        due: dict[int, list[NeighbourState]] = {}
         for i, state in self._held.pop(tick, []):
             if live[i]:
-                self._relay(i, state)
+                due.setdefault(i, []).append(state)
+        for i, states in due.items():
+            self._relay(i, states)
