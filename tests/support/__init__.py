@@ -18,7 +18,10 @@ Modules (everything is also importable from ``tests.support`` itself):
 * :mod:`tests.support.rig`        the SIL / HIL rig: :class:`Rig`, :func:`firmware`,
   :func:`observe_sensor_frames`;
 * :mod:`tests.support.attacks`    the security suite's instruments: :class:`AttackWindow` (a rogue
-  run inside a SIL episode, the runtimes' counters before and during it), :func:`udp_ports_of`.
+  run inside a SIL episode, the runtimes' counters before and during it), :func:`run_attack`
+  (one such episode), :func:`udp_ports_of`;
+* :mod:`tests.support.can_rogue`  a rogue program on one robot's CAN bus (spoofed link sequence
+  numbers, forged first frames, unauthenticated / forged / replayed frames); not imported here.
 
 Conftest modules hold only fixtures and pytest hooks; they call into this package.
 Nothing here imports torch, pybullet or the simulator at import time.

@@ -23,10 +23,13 @@ from typing import Any
 from tests.support.logs import read_jsonl
 from tests.support.processes import tagged_processes
 
-__all__ = ["RuntimeCounts", "AttackWindow", "udp_ports_of", "runtime_pid", "bridge_pid", "cpu_seconds", "format_figures"]
+__all__ = ["RuntimeCounts", "AttackWindow", "AttackRun", "run_attack", "udp_ports_of", "runtime_pid", "bridge_pid",
+           "cpu_seconds", "format_figures"]
 
 #: a robot's runtime counters the security figures report (names of ``RuntimeStats`` fields)
 _COUNTED = ("frames", "failsafe_entries", "stops", "restarts", "deadline_misses", "ticks")
+#: the firmware link's counters (``LinkStats`` fields), reported as ``link_<name>``
+_LINK_COUNTED = ("received", "malformed", "rejected")
 
 
 @dataclass(frozen=True)
@@ -40,13 +43,16 @@ class RuntimeCounts:
     def read(cls, log: Path, rogue_seq_from: int | None = None) -> "RuntimeCounts":
         lines = read_jsonl(log)
         stats = lines[-1].get("stats", {}) if lines else {}
+        link = lines[-1].get("links", {}).get("firmware", {}) if lines else {}
         rogue = 0
         if rogue_seq_from is not None:
             rogue = sum(1 for line in lines if line.get("event") == "tick" and line.get("frame_seq", -1) >= rogue_seq_from)
-        return cls({name: int(stats.get(name, 0)) for name in _COUNTED}, rogue)
+        values = {name: int(stats.get(name, 0)) for name in _COUNTED}
+        values.update({f"link_{name}": int(link.get(name, 0)) for name in _LINK_COUNTED})
+        return cls(values, rogue)
 
     def minus(self, earlier: "RuntimeCounts") -> dict[str, int]:
-        out = {name: self.values[name] - earlier.values[name] for name in _COUNTED}
+        out = {name: self.values[name] - earlier.values[name] for name in self.values}
         out["rogue_actions"] = self.rogue_actions - earlier.rogue_actions
         return out
 
@@ -169,3 +175,54 @@ def format_figures(title: str, figures: dict[int, dict[str, int]], names: tuple[
         rows.append(f"{k:>5}  " + "  ".join(f"{c:>22}" for c in cells))
     return "\n".join(rows)
 
+
+
+@dataclass
+class AttackRun:
+    """What :func:`run_attack` gives back: the SIL report, the window (its figures), the rogue's own JSON line."""
+
+    report: Any
+    window: AttackWindow
+    rogue_said: dict[str, Any]
+
+
+def run_attack(tmp_path: Path, processes: Any, used: Any, model: Path, n_robots: int,
+               rogue_argv: Callable[[Path, int], list[str]], *, link: str = "mavlink",
+               key_file: Path | None = None, rogue_seq_from: int | None = None, window_ticks: int = 15,
+               settle_ticks: int = 10, rogue_start_s: float = 8.0) -> AttackRun:
+    """One real-time ``swarm-sil`` episode with a rogue started mid-run (see :class:`AttackWindow`).
+
+    ``rogue_argv(ready_file, port_base)`` is the rogue's command line; it must create the
+    ready file once it attacks and print one JSON line when SIGTERM ends it.  The ports
+    ``port_base + 1..n`` (each robot's firmware link: a UDP port, or a CAN bus's multicast
+    port) are added to ``used``; ``key_file`` signs (or authenticates) every link.
+    ``rogue_start_s``: how long the rogue may take to get ready (a loaded machine starts a
+    Python process slowly); the episode runs that much longer.
+    """
+    import json
+    import signal
+
+    from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
+
+    base = free_port_base(n_robots)
+    used.ports += [base + k for k in range(1, n_robots + 1)]
+    logs = tmp_path / "logs"
+    ready = tmp_path / "rogue.ready"
+    window = AttackWindow(
+        logs={k: logs / f"robot{k}.jsonl" for k in range(1, n_robots + 1)},
+        start_rogue=lambda: processes.start(rogue_argv(ready, base), "rogue"),
+        ready_file=ready,
+        settle_ticks=settle_ticks,
+        window_ticks=window_ticks,
+        rogue_seq_from=rogue_seq_from,
+        stop_rogue=lambda proc: processes.stop(proc, signal.SIGTERM),
+    )
+    steps = settle_ticks + 3 * window_ticks + int(rogue_start_s / 0.2)
+    config = SilConfig(task="dispersion", n_robots=n_robots, link=link, steps=steps, seed=3, model=model,
+                       port_base=base, stop_when_settled=False, work_dir=logs, keep_logs=True,
+                       signing_key_file=key_file)
+    report = run_sil(config, on_tick=window.on_tick)
+    if window.rogue is not None and window.rogue.poll() is None:
+        processes.stop(window.rogue, signal.SIGTERM)
+    lines = [line for line in processes.output("rogue").splitlines() if line.startswith("{")]
+    return AttackRun(report, window, json.loads(lines[-1]) if lines else {})
