@@ -86,6 +86,8 @@ __all__ = [
 
 #: How long a receive thread waits in one ``recv`` (bounds how late it notices a stop).
 _RECV_SLICE_S = 0.25
+#: Records a receive thread hands over at most per wake-up (a lockstep round of 100 robots is ~100).
+_DRAIN_RECORDS = 128
 
 
 class Policy(Protocol):
@@ -213,12 +215,16 @@ class _TickLog:
 class _Receivers:
     """One thread per link: receive records and queue them, with their arrival time, for :meth:`RobotRuntime.run`.
 
-    The inbox holds ``(link name, record, rx_s)``; ``None`` wakes the loop (a stop request).
+    The inbox holds ``(link name, records, rx_s)``: everything one wake-up of the thread found
+    waiting (a datagram may hold many records: the bridge relays a round's states in few),
+    in arrival order; ``None`` wakes the loop (a stop request).  One item per wake-up, not
+    per record: each hand-over wakes the loop's thread, and on a machine running many
+    runtimes every wake-up is a context switch.
     """
 
     def __init__(self, links: dict[str, Link], stats: RuntimeStats, log: logging.Logger,
                  clock: Callable[[], float], stopping: Callable[[], bool], robot_id: int) -> None:
-        self.inbox: queue.SimpleQueue[tuple[str, Record, float] | None] = queue.SimpleQueue()
+        self.inbox: queue.SimpleQueue[tuple[str, list[Record], float] | None] = queue.SimpleQueue()
         self._links = links
         self._stats = stats
         self._log = log
@@ -260,7 +266,21 @@ class _Receivers:
                 continue
             if record is not None:
                 reported = False
-                self.inbox.put((name, record, self._clock()))
+                self.inbox.put((name, self._drain(link, record), self._clock()))
+
+    @staticmethod
+    def _drain(link: Link, first: Record) -> list[Record]:
+        """``first`` and the records already waiting behind it (at most :data:`_DRAIN_RECORDS`: a flood must not starve the loop)."""
+        records = [first]
+        while len(records) < _DRAIN_RECORDS:
+            try:
+                record = link.recv(0.0)
+            except Exception:  # noqa: BLE001 -- the next blocking recv meets it again and reports it
+                break
+            if record is None:
+                break
+            records.append(record)
+        return records
 
 
 class RobotRuntime:
@@ -400,8 +420,9 @@ class RobotRuntime:
                 except queue.Empty:
                     continue
                 while item is not None:
-                    name, record, rx_s = item
-                    self.handle(record, rx_s, from_link=name)
+                    name, records, rx_s = item
+                    for record in records:
+                        self.handle(record, rx_s, from_link=name)
                     try:
                         item = self._receivers.inbox.get_nowait()
                     except queue.Empty:
