@@ -35,6 +35,7 @@ import collections
 import contextlib
 import gc
 import hashlib
+import heapq
 import math
 import os
 import platform
@@ -152,26 +153,41 @@ def _collector_paused():
             gc.enable()
 
 
+#: the fuzz run's receivers: datagram and stream framing, unsigned and signed
+_FUZZ_RECEIVERS = (
+    lambda: MavlinkCodec("runtime", ROBOT),
+    lambda: MavlinkCodec("runtime", ROBOT, signing=SigningConfig(KEY)),
+    lambda: MavlinkCodec("bridge", framing="stream"),
+    lambda: MavlinkCodec("bridge", signing=SigningConfig(KEY), framing="stream"),
+)
+#: the slowest inputs of each kind kept to be timed again
+_SLOWEST_KEPT = 5
+_RETIMES = 5
+
+
 def fuzz_mavlink_decoder(inputs: int, seed: int) -> dict[str, Any]:
-    """Feed ``inputs`` hostile inputs to four receivers; count outcomes, crashes and the worst parse time."""
+    """Feed ``inputs`` hostile inputs to four receivers; count outcomes, crashes and the worst parse time.
+
+    The worst parse time is taken twice: the most CPU time one receiver spent on one input
+    as it happened (``worst_seen_us``; on a shared virtual machine a single sample can hold
+    time the hypervisor gave to others), and the cost of the slowest inputs of each kind
+    timed again, best of a few runs each on fresh receivers (``worst_us``: what the input
+    itself costs).
+    """
     rng = random.Random(seed)
-    receivers = [
-        MavlinkCodec("runtime", ROBOT),
-        MavlinkCodec("runtime", ROBOT, signing=SigningConfig(KEY)),
-        MavlinkCodec("bridge", framing="stream"),
-        MavlinkCodec("bridge", signing=SigningConfig(KEY), framing="stream"),
-    ]
+    receivers = [make() for make in _FUZZ_RECEIVERS]
     senders = [MavlinkCodec("bridge"), MavlinkCodec("bridge", signing=SigningConfig(KEY))]
     counts: collections.Counter[str] = collections.Counter()
-    # (input kind, framing) -> the most CPU time one receiver spent on one input (thread CPU time:
-    # on a shared machine a wall-clock maximum measures the scheduler, not the parser)
-    worst_s: dict[tuple[str, str], float] = collections.defaultdict(float)
+    # (input kind, framing) -> the slowest (CPU s, k, receiver index, input) seen, at most _SLOWEST_KEPT
+    slowest: dict[tuple[str, str], list[tuple[float, int, int, bytes]]] = collections.defaultdict(list)
     t0 = time.perf_counter()
     with _collector_paused():
         for k in range(inputs):
             if k % 1000 == 0:
                 gc.collect()
-            _fuzz_one(k, rng, receivers, senders, counts, worst_s)
+            _fuzz_one(k, rng, receivers, senders, counts, slowest)
+        worst_us = {where: max(_retime(index, data) for _, _, index, data in kept) * 1e6
+                    for where, kept in sorted(slowest.items())}
     elapsed = time.perf_counter() - t0
     internal = sum(r.counters.internal_errors for r in receivers)
     counts["crash: decoder errors caught by the safety net"] += internal
@@ -186,12 +202,26 @@ def fuzz_mavlink_decoder(inputs: int, seed: int) -> dict[str, Any]:
         "hangs": counts["hang: input taking over 1 s"],
         "counts": dict(sorted(counts.items())),
         "codec_counters": dict(sorted(totals.items())),
-        "worst_cpu_us": {where: value * 1e6 for where, value in sorted(worst_s.items())},
+        "worst_seen_us": {where: max(kept)[0] * 1e6 for where, kept in sorted(slowest.items())},
+        "worst_us": worst_us,
     }
 
 
+def _retime(receiver_index: int, data: bytes) -> float:
+    """CPU seconds ``data`` costs a fresh receiver of the fuzz run's kind ``receiver_index`` (best of a few)."""
+    best = math.inf
+    for _ in range(_RETIMES):
+        receiver = _FUZZ_RECEIVERS[receiver_index]()
+        gc.collect()
+        t0 = time.thread_time()
+        receiver.feed(data)
+        best = min(best, time.thread_time() - t0)
+    return best
+
+
 def _fuzz_one(k: int, rng: random.Random, receivers: list[MavlinkCodec], senders: list[MavlinkCodec],
-              counts: collections.Counter[str], worst_s: dict[tuple[str, str], float]) -> None:
+              counts: collections.Counter[str], slowest: dict[tuple[str, str], list[tuple[float, int, int, bytes]]]
+              ) -> None:
     """Input ``k`` of the fuzz run, fed to every receiver; outcomes counted into ``counts``."""
     kind = k % 4
     if kind == 0:
@@ -216,15 +246,19 @@ def _fuzz_one(k: int, rng: random.Random, receivers: list[MavlinkCodec], senders
         name = "parse-cost flood"
     counts[f"input: {name}"] += 1
     started = time.perf_counter()
-    for receiver in receivers:
+    for index, receiver in enumerate(receivers):
         one = time.thread_time()
         try:
             items = receiver.feed(data)
         except Exception as exc:  # a crash: must never happen
             counts[f"crash: {type(exc).__name__}"] += 1
             continue
-        where = (name, "stream" if receiver.framer.stream else "datagram")
-        worst_s[where] = max(worst_s[where], time.thread_time() - one)
+        spent = time.thread_time() - one
+        kept = slowest[(name, "stream" if receiver.framer.stream else "datagram")]
+        if len(kept) < _SLOWEST_KEPT:
+            heapq.heappush(kept, (spent, k, index, data))
+        elif spent > kept[0][0]:
+            heapq.heapreplace(kept, (spent, k, index, data))
         for item in items:
             if isinstance(item, MalformedFrame):
                 counts["out: MalformedFrame"] += 1
@@ -308,9 +342,11 @@ def run_mavlink_benchmarks(repeats: int = 2000, fuzz_inputs: int = 100_000, seed
     for name, value in result["counts"].items():
         print(f"  {name:<50}{value:>10}")
     print("  codec counters (all receivers): " + ", ".join(f"{k} {v}" for k, v in result["codec_counters"].items()))
-    print("  worst CPU time of one receiver on one input (datagram receivers: one datagram; stream: one read):")
-    for (name, framing), value in result["worst_cpu_us"].items():
-        print(f"    {name + ', ' + framing:<48}{value:>10.0f} us")
+    print("  worst parse time of one input (datagram receivers: one datagram; stream: one read), CPU us:")
+    print(f"    {'input, framing':<48}{'worst':>10}{'as seen':>10}   (worst: the {_SLOWEST_KEPT} slowest inputs "
+          f"timed again, best of {_RETIMES} each)")
+    for where, value in result["worst_us"].items():
+        print(f"    {where[0] + ', ' + where[1]:<48}{value:>10.0f}{result['worst_seen_us'][where]:>10.0f}")
     print(f"machine load at the end: {_load()}")
     return result["crashes"] == 0 and result["hangs"] == 0
 
