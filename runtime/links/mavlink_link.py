@@ -71,7 +71,7 @@ from runtime.links.mavlink_udp import PeerPin, open_udp_socket
 from runtime.messages import Record, Role
 from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES, MAVLINK_MAX_FRAMES_PER_DATAGRAM
 
-__all__ = ["MavlinkLink", "MavlinkAddress", "parse_mavlink_address", "ADDRESS_FORMS"]
+__all__ = ["MavlinkLink", "MavlinkAddress", "DatagramPacker", "parse_mavlink_address", "ADDRESS_FORMS"]
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +129,41 @@ def parse_mavlink_address(address: str) -> MavlinkAddress:
     if kind == "serial" and value <= 0:
         raise ConfigError(f"MAVLink address {address!r}: baud rate must be positive; got {value}")
     return MavlinkAddress(kind, host, value)
+
+
+class DatagramPacker:
+    """Whole records' frames gathered into datagrams within the receiving framer's limits.
+
+    :meth:`add` one record's frames at a time; it hands back the datagram gathered so far
+    (bytes, records in it) when this record would not fit in it any more (at most
+    :data:`~runtime.protocol.MAVLINK_MAX_DATAGRAM_BYTES` bytes and
+    :data:`~runtime.protocol.MAVLINK_MAX_FRAMES_PER_DATAGRAM` frames; a record that alone
+    exceeds them still goes whole, in a datagram of its own).  :meth:`take` hands back the last one.
+    """
+
+    def __init__(self) -> None:
+        self._frames: list[bytes] = []
+        self._bytes = 0
+        self._records = 0
+
+    def add(self, frames: list[bytes]) -> tuple[bytes, int] | None:
+        size = sum(len(f) for f in frames)
+        full = None
+        if self._records and (self._bytes + size > MAVLINK_MAX_DATAGRAM_BYTES
+                              or len(self._frames) + len(frames) > MAVLINK_MAX_FRAMES_PER_DATAGRAM):
+            full = self.take()
+        self._frames += frames
+        self._bytes += size
+        self._records += 1
+        return full
+
+    def take(self) -> tuple[bytes, int] | None:
+        """The datagram gathered so far and how many records it holds (None if empty); starts a new one."""
+        if not self._records:
+            return None
+        out = (b"".join(self._frames), self._records)
+        self._frames, self._bytes, self._records = [], 0, 0
+        return out
 
 
 class MavlinkLink(Link):
@@ -236,26 +271,21 @@ class MavlinkLink(Link):
         raises after the records before it went out.
         """
         with self._send_lock:
-            datagram: list[bytes] = []
-            size = frames = count = 0
+            packer = DatagramPacker()
             try:
                 for record in records:
-                    encoded = self.codec.encode_frames(record)
+                    frames = self.codec.encode_frames(record)
                     if self._lose_next:
                         self._lose_next -= 1  # encoded (header seqs used up), never transmitted
                         self._count_sent(1)
                         continue
-                    more = sum(len(f) for f in encoded)
-                    if count and (size + more > MAVLINK_MAX_DATAGRAM_BYTES
-                                  or frames + len(encoded) > MAVLINK_MAX_FRAMES_PER_DATAGRAM):
-                        full, full_count = b"".join(datagram), count
-                        datagram, size, frames, count = [], 0, 0, 0  # before sending: a failure must not resend it
-                        self._transmit_counted(full, full_count)
-                    datagram += encoded
-                    size, frames, count = size + more, frames + len(encoded), count + 1
+                    full = packer.add(frames)
+                    if full is not None:
+                        self._transmit_counted(*full)
             finally:
-                if count:
-                    self._transmit_counted(b"".join(datagram), count)
+                rest = packer.take()
+                if rest is not None:
+                    self._transmit_counted(*rest)
 
     def _transmit_counted(self, data: bytes, records: int) -> None:
         """Transmit one datagram of ``records`` records and count them sent, or dropped when the buffer is full."""

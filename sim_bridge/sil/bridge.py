@@ -250,6 +250,7 @@ class Bridge:
             now = time.monotonic()
             if now - boundary > tau / 2:
                 self._overruns += 1
+            self._radio.flush()  # every state heard this tick is relayed before the next tick's frames
             inputs = [r.wheel_input(tick_start, tau, cfg.firmware_timeout_s) for r in self._robots]
             commands = [cmd for cmd, _ in inputs]
             if self._step(commands, np.array([f for _, f in inputs]), on_tick, started):
@@ -317,9 +318,12 @@ class Bridge:
 
     # ---- links ---------------------------------------------------------------------------------
     def _pump(self, timeout_s: float) -> None:
-        """Wait up to ``timeout_s`` for traffic on any link; handle everything that arrived."""
+        """Wait up to ``timeout_s`` for traffic on any link (less while relays are held); handle what arrived."""
+        due = self._radio.flush_due_s
+        if due is not None:
+            timeout_s = min(timeout_s, due - time.monotonic())
         self._robots.pump(timeout_s, self._on_record)
-        self._radio.flush()
+        self._radio.flush_if_due(time.monotonic())
 
     def _on_record(self, k: int, record: Record) -> None:
         r = self._robots[k]
@@ -340,7 +344,7 @@ class Bridge:
                 r.take_state_seq(record.seq, self._tick)
             elif self.config.relay:
                 assert self.env is not None
-                self._radio.route(k, record, self._tick, self._live(self._tick), self.env.sensing)
+                self._radio.route(k, record, self._tick, self._live(self._tick), self.env.sensing, now)
 
     # ---- results -------------------------------------------------------------------------------
     def summary(self) -> dict[str, Any]:

@@ -13,8 +13,9 @@ NeighbourState's frame is packed once for all its receivers).
 Lockstep: the states of tick ``t`` are collected (:meth:`Radio.store`), then
 :meth:`Radio.relay_round` sends the deliveries of tick ``t`` -- each taken from the tick
 ``t - latency`` history -- with the round marker last in each receiver's batch.  Real time: each state is
-routed as it arrives (:meth:`Radio.route`); undelayed ones go out at the end of the receive
-round (:meth:`Radio.flush`), delayed ones when their tick comes (:meth:`Radio.release`).
+routed as it arrives (:meth:`Radio.route`); undelayed ones are held at most
+:data:`RELAY_HOLD_S` and go out together (:meth:`Radio.flush`), delayed ones when their tick
+comes (:meth:`Radio.release`).
 """
 
 from __future__ import annotations
@@ -27,7 +28,14 @@ import numpy as np
 
 from runtime.messages import NeighbourState, Record
 
-__all__ = ["Radio", "RadioStats"]
+__all__ = ["Radio", "RadioStats", "RELAY_HOLD_S"]
+
+#: Real time: how long an undelayed relay may wait for others to the same receiver, so that
+#: one datagram carries many.  The runtimes' states of a tick trickle in over a few
+#: milliseconds; sent as each receive round ends, a receiver's relays went out in as many
+#: datagrams as there were rounds.  Far below a tick (0.2 s), so no relay misses the
+#: receiver's next step because of it.
+RELAY_HOLD_S = 0.01
 
 #: send(receiver index, records in order) -> whether they went out
 Send = Callable[[int, Sequence[Record]], bool]
@@ -63,6 +71,7 @@ class Radio:
         # real time: tick due -> [(receiver index, state)]; relays of the current receive round
         self._held: dict[int, list[tuple[int, NeighbourState]]] = {}
         self._outbox: dict[int, list[NeighbourState]] = {}
+        self._outbox_since_s: float | None = None  # monotonic time the oldest relay in the outbox was queued
 
     def count_offered(self, live: np.ndarray, delivered: np.ndarray) -> None:
         """Account one tick: every live sender offers its state to every other live robot."""
@@ -124,8 +133,9 @@ class Radio:
             self._relay(i, outbox.get(i, []), closing(i))
 
     # ---- real time --------------------------------------------------------------------------
-    def route(self, sender: int, state: NeighbourState, tick: int, live: np.ndarray, sensing: Any) -> None:
-        """Robot ``sender``'s state arrived during ``tick``: queue it for its receivers."""
+    def route(self, sender: int, state: NeighbourState, tick: int, live: np.ndarray, sensing: Any,
+              now_s: float = 0.0) -> None:
+        """Robot ``sender``'s state arrived during ``tick`` (at monotonic ``now_s``): queue it for its receivers."""
         if not live[sender]:
             return
         for i in np.flatnonzero(sensing.delivered[:, sender] & live).tolist():
@@ -134,14 +144,28 @@ class Radio:
             if lag:
                 self._held.setdefault(tick + lag, []).append((i, state))
             else:
+                if self._outbox_since_s is None:
+                    self._outbox_since_s = now_s
                 self._outbox.setdefault(i, []).append(state)
 
-    def flush(self) -> None:
-        """Send the relays gathered in one receive round, receiver by receiver.
+    @property
+    def flush_due_s(self) -> float | None:
+        """When the held relays must go out (monotonic; :data:`RELAY_HOLD_S` after the oldest), None if none are held."""
+        return None if self._outbox_since_s is None else self._outbox_since_s + RELAY_HOLD_S
 
-        Back to back per receiver: its process wakes once for the batch instead of once per
-        state (on a machine running every runtime, each wake-up can preempt the bridge).
+    def flush_if_due(self, now_s: float) -> None:
+        """:meth:`flush` once the oldest held relay has waited :data:`RELAY_HOLD_S`."""
+        due = self.flush_due_s
+        if due is not None and now_s >= due:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the relays held, receiver by receiver, each receiver's in one batch.
+
+        One batch per receiver: its process wakes once for it instead of once per state (on
+        a machine running every runtime, each wake-up can preempt the bridge).
         """
+        self._outbox_since_s = None
         if not self._outbox:
             return
         outbox, self._outbox = self._outbox, {}

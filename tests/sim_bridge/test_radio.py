@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from runtime.messages import Heartbeat, NeighbourState, Role, RobotStatus
-from sim_bridge.sil.radio import Radio
+from sim_bridge.sil.radio import RELAY_HOLD_S, Radio
 
 N = 5
 RANGE_M = 1.0
@@ -91,3 +91,19 @@ def test_real_time_sends_each_receivers_states_of_a_receive_round_as_one_batch()
     assert radio.stats.relayed == 8
     radio.flush()
     assert len(sent.batches) == N  # nothing left over
+
+
+def test_real_time_holds_relays_briefly_so_states_trickling_in_share_a_batch() -> None:
+    sent = Recorder()
+    radio = Radio(N, 0, sent)
+    live = np.ones(N, dtype=bool)
+    assert radio.flush_due_s is None
+    radio.route(0, state(0, 3), 3, live, sensing(), now_s=100.0)
+    radio.flush_if_due(100.0 + RELAY_HOLD_S / 2)
+    radio.route(2, state(2, 3), 3, live, sensing(), now_s=100.0 + RELAY_HOLD_S / 2)
+    assert sent.batches == []  # still within the hold
+    assert radio.flush_due_s == 100.0 + RELAY_HOLD_S  # from the oldest held relay
+    radio.flush_if_due(100.0 + RELAY_HOLD_S)
+    # robot 2 (index 1) hears both robots 1 and 3 in one batch
+    assert [s.robot_id for s in dict(sent.batches)[1]] == [1, 3]
+    assert radio.flush_due_s is None
