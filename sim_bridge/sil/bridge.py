@@ -283,20 +283,7 @@ class Bridge:
         """Step the twin with the commands (each for ``fraction`` of the tick); True when the episode is over."""
         env = self.env
         assert env is not None
-        n = len(commands)
-        v = np.zeros(n)
-        w = np.zeros(n)
-        actions = np.full(n, -1, dtype=np.int64)
-        logged = [-1] * n
-        for k, cmd in enumerate(commands):
-            if cmd is None:
-                continue
-            v[k], w[k] = self._snap(cmd)
-            if 0 <= cmd.action < self.contract.n_actions:
-                actions[k] = cmd.action
-            logged[k] = cmd.action
-        v *= fraction
-        w *= fraction
+        v, w, actions, logged = self._snap.wheel_inputs(commands, fraction)
         _, _, truncated, info = env.step_velocities(v, w, actions)
         self._tick += 1
         answered = sum(c is not None for c in commands)

@@ -290,6 +290,7 @@ class CommandSnap:
     """Command -> (v m/s, w rad/s) for the twin, snapped to the action table within link quantisation."""
 
     def __init__(self, contract: Contract) -> None:
+        self._n_actions = contract.n_actions
         self._v = np.array([row[0] for row in contract.action_table], dtype=np.float64)
         self._w = np.array([row[1] for row in contract.action_table], dtype=np.float64)
 
@@ -303,3 +304,21 @@ class CommandSnap:
             row = int(np.flatnonzero(ok)[0])
             return float(self._v[row]), float(self._w[row])
         return float(cmd.linear_mps), float(cmd.angular_radps)
+
+    def wheel_inputs(self, commands: list[WheelCommand | None], fraction: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
+        """Every robot's (v, w) for this tick (each for ``fraction`` of it; no command = still), the
+        actions the twin records (-1: none or not a table row) and the actions as sent, for the log."""
+        n = len(commands)
+        v = np.zeros(n)
+        w = np.zeros(n)
+        actions = np.full(n, -1, dtype=np.int64)
+        logged = [-1] * n
+        for k, cmd in enumerate(commands):
+            if cmd is None:
+                continue
+            v[k], w[k] = self(cmd)
+            if 0 <= cmd.action < self._n_actions:
+                actions[k] = cmd.action
+            logged[k] = cmd.action
+        return v * fraction, w * fraction, actions, logged
