@@ -64,10 +64,10 @@ from typing import Any
 
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, UnknownNameError
-from runtime.links.base import Link, LinkBusy, LinkClosedError, LinkError, MalformedFrame, RejectedFrame
+from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
 from runtime.links.mavlink_codec import CodecCounters, Decoded, MavlinkCodec, SequenceGap
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig, load_signing_key, process_replay_guard
-from runtime.links.mavlink_udp import PeerPin, open_udp_socket
+from runtime.links.mavlink_udp import PeerPin, open_udp_socket, send_datagram
 from runtime.messages import Record, Role
 from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES, MAVLINK_MAX_FRAMES_PER_DATAGRAM
 
@@ -86,7 +86,6 @@ ADDRESS_FORMS = (
 _KINDS = ("udpin", "udpout", "udpbcast", "mcast", "serial")
 #: one byte more than a datagram may hold, so a longer one shows as too long (the kernel drops the rest)
 _RECV_BYTES = MAVLINK_MAX_DATAGRAM_BYTES + 1
-_SEND_BACKOFF_S = (0.001, 0.002, 0.004)
 #: datagrams read after a recv deadline before giving up (a flood must not stall the caller)
 _LATE_READS = 64
 #: longest single wait inside recv, so a link closed by another thread is noticed
@@ -331,33 +330,8 @@ class MavlinkLink(Link):
         assert self._sock is not None
         if self.peer is None:
             raise LinkBusy(f"{self.address}: no peer heard yet, nowhere to send")
-        connected = self.parsed_address.kind == "udpout"
-        refused_once = False
-        for pause in (*_SEND_BACKOFF_S, None):
-            try:
-                if connected:
-                    self._sock.send(data)
-                else:
-                    self._sock.sendto(data, self.peer)
-                return
-            except (BlockingIOError, InterruptedError):
-                pass
-            except OSError as exc:
-                if exc.errno == errno.ECONNREFUSED:
-                    # a connected socket reports an earlier datagram's ICMP port-unreachable
-                    # (the peer was not listening yet) instead of sending: send again at once
-                    if refused_once:
-                        raise LinkBusy(f"{self.address}: {self.peer} is not listening (port unreachable)") from None
-                    refused_once = True
-                    continue
-                if exc.errno != errno.ENOBUFS:
-                    if self._closed:
-                        raise LinkClosedError(f"link {self.address} was closed while sending") from None
-                    raise LinkError(f"{self.address}: send to {self.peer} failed: {exc.strerror or exc}") from None
-            if pause is None:
-                break
-            time.sleep(pause)
-        raise LinkBusy(f"{self.address}: transmit buffer full after {len(_SEND_BACKOFF_S)} retries")
+        send_datagram(self._sock, data, self.peer, connected=self.parsed_address.kind == "udpout", name=self.address,
+                      closed=lambda: self._closed)
 
     def _recv_record(self, timeout_s: float | None) -> Record | None:
         deadline = None if timeout_s is None else time.monotonic() + timeout_s

@@ -16,12 +16,50 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from runtime.links.base import LinkError
+from runtime.links.base import LinkBusy, LinkClosedError, LinkError
 from runtime.protocol import MAVLINK_PEER_REPIN_SILENCE_S
 
-__all__ = ["open_udp_socket", "PeerPin"]
+__all__ = ["open_udp_socket", "send_datagram", "PeerPin"]
 
 log = logging.getLogger(__name__)
+
+#: pauses between tries when the kernel's send buffer is full (then the send is given up: LinkBusy)
+_SEND_BACKOFF_S = (0.001, 0.002, 0.004)
+
+
+def send_datagram(sock: socket.socket, data: bytes, peer: tuple[Any, ...], *, connected: bool, name: str,
+                  closed: Callable[[], bool]) -> None:
+    """One datagram to ``peer`` (``connected``: the socket's own peer), backing off briefly when the buffer is full.
+
+    A full buffer after the backoff, or a peer not listening yet, is :class:`LinkBusy` (the caller
+    counts it and goes on); a socket closed meanwhile is :class:`LinkClosedError`.
+    """
+    refused_once = False
+    for pause in (*_SEND_BACKOFF_S, None):
+        try:
+            if connected:
+                sock.send(data)
+            else:
+                sock.sendto(data, peer)
+            return
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError as exc:
+            if exc.errno == errno.ECONNREFUSED:
+                # a connected socket reports an earlier datagram's ICMP port-unreachable
+                # (the peer was not listening yet) instead of sending: send again at once
+                if refused_once:
+                    raise LinkBusy(f"{name}: {peer} is not listening (port unreachable)") from None
+                refused_once = True
+                continue
+            if exc.errno != errno.ENOBUFS:
+                if closed():
+                    raise LinkClosedError(f"link {name} was closed while sending") from None
+                raise LinkError(f"{name}: send to {peer} failed: {exc.strerror or exc}") from None
+        if pause is None:
+            break
+        time.sleep(pause)
+    raise LinkBusy(f"{name}: transmit buffer full after {len(_SEND_BACKOFF_S)} retries")
 
 
 def open_udp_socket(kind: str, host: str, port: int, *, interface: str | None, name: str
