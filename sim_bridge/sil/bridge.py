@@ -92,8 +92,10 @@ class Bridge:
         self.env = SwarmEnv(cfg.env_config(), self.contract)
         try:
             self.env.reset(seed=cfg.env_seed)
+            # answer duplicates only where a heartbeat is proven genuine (signed) and not heard back
+            # (CAN hears itself): unsigned, a forged heartbeat would make the genuine runtime exit
             self._robots = FirmwareSet(cfg.n_robots, self._open_robot_link,
-                                       answer_duplicates=self.plan.scheme == "mavlink")  # CAN hears itself
+                                       answer_duplicates=self.plan.scheme == "mavlink" and cfg.signing_key is not None)
         except BaseException:
             self.close()
             raise

@@ -56,7 +56,8 @@ class FirmwareEmulator:
     is answered with the other instance's latest Heartbeat, so the runtime this link replies
     to hears that its robot id is taken and exits (a runtime's own link drops such frames as
     its echo otherwise).  Not on a link that hears its own frames back (CAN multicast): the
-    answer would come back as yet another heartbeat of that instance.
+    answer would come back as yet another heartbeat of that instance; and not on an unsigned
+    link, where anyone could forge the "other instance" and make the genuine runtime exit.
     """
 
     def __init__(self, robot_id: int, link: Link, *, answer_duplicates: bool = False) -> None:
