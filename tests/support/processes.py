@@ -25,6 +25,15 @@ SESSION_TAG_ENV = "SWARM_HIL_SESSION"
 LEAK_GRACE_S = 5.0
 
 
+#: the one helper process a test process may keep: started by the first ``spawn`` use (the
+#: training actors' tests) and kept by multiprocessing until the test process exits
+_TEST_PROCESS_HELPER = "multiprocessing.resource_tracker"
+
+
+def _parent_pid(stat: str) -> int:
+    return int(stat.rsplit(")", 1)[1].split()[1])
+
+
 def tagged_processes() -> list[tuple[int, str]]:
     """Processes (pid, command line) alive with this session's tag, this one excluded."""
     tag = f"{SESSION_TAG_ENV}={os.environ[SESSION_TAG_ENV]}".encode()
@@ -41,6 +50,8 @@ def tagged_processes() -> list[tuple[int, str]]:
             cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
         except OSError:
             continue
+        if _TEST_PROCESS_HELPER in cmd and _parent_pid(stat) == os.getpid():
+            continue  # multiprocessing's resource tracker lives as long as the test process itself
         found.append((int(entry.name), cmd.strip()))
     return found
 
