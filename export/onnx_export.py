@@ -263,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--opset must be between 7 and 21; got {args.opset}")
     key = None
     if args.signing_key is not None:
-        from runtime.links.mavlink_signing import load_signing_key
+        from runtime.keys import load_signing_key
 
         key = load_signing_key(None, args.signing_key)
     model = load_model(args.model)

@@ -146,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args)
 
     from runtime.links.locality import require_signing
-    from runtime.links.mavlink_signing import load_signing_key
+    from runtime.keys import load_signing_key
     from runtime.loop import RobotRuntime, RuntimeConfig
     from runtime.model_integrity import parse_sha256
     from runtime.policy import load_policy_for

@@ -146,7 +146,7 @@ class CanLinkOptions:
         if self.signing_key is not None or self.signing_key_file is not None:
             # the one swarm key loader (file checks included); imported here so that
             # unauthenticated CAN does not load the MAVLink modules
-            from runtime.links.mavlink_signing import load_signing_key
+            from runtime.keys import load_signing_key
 
             key = load_signing_key(self.signing_key, self.signing_key_file)
             object.__setattr__(self, "auth", CanAuthConfig(key, self.auth_window_s))

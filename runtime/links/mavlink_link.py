@@ -66,7 +66,8 @@ from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, UnknownNameError
 from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
 from runtime.links.mavlink_codec import CodecCounters, Decoded, MavlinkCodec, SequenceGap
-from runtime.links.mavlink_signing import ReplayGuard, SigningConfig, load_signing_key, process_replay_guard
+from runtime.keys import load_signing_key
+from runtime.links.mavlink_signing import ReplayGuard, SigningConfig, process_replay_guard
 from runtime.links.mavlink_udp import PeerPin, open_udp_socket, send_datagram
 from runtime.messages import Record, Role
 from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES, MAVLINK_MAX_FRAMES_PER_DATAGRAM

@@ -22,12 +22,9 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
-import re
-import stat
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 from runtime.errors import ConfigError
 from runtime.links.base import RejectedFrame
@@ -41,7 +38,6 @@ __all__ = [
     "FrameVerifier",
     "ReplayGuard",
     "process_replay_guard",
-    "load_signing_key",
     "signing_timestamp",
 ]
 
@@ -51,7 +47,6 @@ _TIMESTAMP_UNITS_PER_S = 100_000
 _TIMESTAMP_LIMIT = 1 << 48
 _LINK_IDS = 256
 #: permission bits that let users other than the owner read or replace a key file
-_SHARED_MODE_BITS = stat.S_IRGRP | stat.S_IWGRP | stat.S_IROTH | stat.S_IWOTH
 
 
 def signing_timestamp(unix_time_s: float) -> int:
@@ -59,51 +54,6 @@ def signing_timestamp(unix_time_s: float) -> int:
     return max(0, int((unix_time_s - MAVLINK_EPOCH_UNIX_S) * _TIMESTAMP_UNITS_PER_S))
 
 
-def load_signing_key(
-    signing_key: bytes | bytearray | None = None, signing_key_file: str | Path | None = None
-) -> bytes | None:
-    """The 32-byte secret key from ``signing_key`` or ``signing_key_file`` (not both).
-
-    A key file holds either the 32 raw bytes or 64 hexadecimal digits (whitespace ignored),
-    and must be private to its owner: a file other users may read or write is refused
-    (on POSIX systems; the fix is ``chmod 600 FILE``).
-    """
-    if signing_key is not None and signing_key_file is not None:
-        raise ConfigError("give signing_key or signing_key_file, not both")
-    if signing_key_file is not None:
-        path = Path(signing_key_file)
-        raw = _read_private_file(path)
-        text = raw.strip()
-        if len(raw) == 32:
-            signing_key = raw
-        elif len(text) == 64 and re.fullmatch(rb"[0-9a-fA-F]{64}", text):
-            signing_key = bytes.fromhex(text.decode())
-        else:
-            raise ConfigError(
-                f"MAVLink signing key file {path} must hold 32 raw bytes or 64 hex digits; it holds {len(raw)} bytes"
-            )
-    if signing_key is None:
-        return None
-    if not isinstance(signing_key, (bytes, bytearray)) or len(signing_key) != 32:
-        got = f"{len(signing_key)} bytes" if isinstance(signing_key, (bytes, bytearray)) else type(signing_key).__name__
-        raise ConfigError(f"MAVLink signing key must be 32 bytes; got {got}")
-    return bytes(signing_key)
-
-
-def _read_private_file(path: Path) -> bytes:
-    """The bytes of key file ``path``; ConfigError if it cannot be read or other users may read or replace it."""
-    try:
-        with open(path, "rb") as f:
-            mode = os.fstat(f.fileno()).st_mode  # of the file read, not of whatever the name points to later
-            raw = f.read()
-    except OSError as exc:
-        raise ConfigError(f"cannot read MAVLink signing key file {path}: {exc.strerror or exc}") from None
-    if os.name == "posix" and mode & _SHARED_MODE_BITS:
-        raise ConfigError(
-            f"MAVLink signing key file {path} is open to other users (mode {stat.S_IMODE(mode):04o}); "
-            f"make it private: chmod 600 {path}"
-        )
-    return raw
 
 
 @dataclass(frozen=True)

@@ -100,7 +100,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     setup_logging(args)
     from runtime.files import check_output_path
     from runtime.links.locality import require_signing
-    from runtime.links.mavlink_signing import load_signing_key
+    from runtime.keys import load_signing_key
     from sim_bridge.sil.bridge import Bridge
     from sim_bridge.sil.config import BridgeConfig
     from sim_bridge.sil.summary import TickReport, write_summary

@@ -144,7 +144,7 @@ class _Checked:
 
 def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
     """Every check that can fail before a process starts (see the module docstring)."""
-    from runtime.links.mavlink_signing import load_signing_key
+    from runtime.keys import load_signing_key
     from runtime.policy import OnnxPolicy, shipped_model_path
     from runtime.rules import is_rule_spec, load_rule
 

@@ -26,10 +26,10 @@ from runtime.links import RejectedFrame, open_link
 from runtime.links.base import MalformedFrame
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap
+from runtime.keys import load_signing_key
 from runtime.links.mavlink_signing import (
     ReplayGuard,
     SigningConfig,
-    load_signing_key,
     process_replay_guard,
     signing_timestamp,
 )
