@@ -218,11 +218,13 @@ def read_status(folder: Path) -> RunResult | None:
         return None
 
 
-def run_one(task: str, preset: str, seed: int, folder: str, evaluation: dict[str, Any]) -> dict[str, Any]:
+def run_one(task: str, preset: str, seed: int, folder: str, evaluation: dict[str, Any], *,
+            workers: int = 0) -> dict[str, Any]:
     """Train, evaluate and record one run; never raises (a failure is a ``failed`` result).
 
     Runs in a Ray worker (or in process); arguments and result are plain data so they cross
-    process and machine boundaries.
+    process and machine boundaries. ``workers`` > 0 trains with that many actor processes
+    (``swarm-train --workers N``); 0 is the single-process, bit-reproducible runner.
     """
     import platform
 
@@ -237,7 +239,13 @@ def run_one(task: str, preset: str, seed: int, folder: str, evaluation: dict[str
         path.parent.mkdir(parents=True, exist_ok=True)
         config = load_preset(preset, task, seed=seed)
         resume = (path / "checkpoint.pt").exists()
-        trainer = Trainer(config, path, resume=resume, force=not resume, progress=False)
+        if workers:
+            from training.distributed import DistributedTrainer, WorkerConfig
+
+            trainer: Trainer = DistributedTrainer(config, path, workers=WorkerConfig(workers=workers),
+                                                  resume=resume, force=not resume, progress=False)
+        else:
+            trainer = Trainer(config, path, resume=resume, force=not resume, progress=False)
         model = trainer.run()
         if model is None:
             raise SwarmError("training stopped before its last episode")
