@@ -177,6 +177,11 @@ class MavlinkMapper:
         self._t0 = monotonic()
         self._max_cm = int(round(contract.range_max_m * 100.0))
         self._min_cm = int(round(contract.range_min_m * 100.0))
+        # every distance a frame can carry within range, in metres on the contract's grid,
+        # computed once by the same numpy rule (so a lookup equals it bit for bit): decoding
+        # a NeighbourState is the per-record cost every robot pays for every neighbour
+        self._metres_of_cm = tuple(float(v) for v in quantise_distances(
+            np.arange(self._max_cm + 1, dtype=np.float64) * 0.01, contract))
         # DISTANCE_SENSOR orientation: MAV_SENSOR_ROTATION_CUSTOM with the exact direction as a
         # body-FRD quaternion (yaw about z-down = minus the contract's ccw angle)
         self._sensor_quaternions = [
@@ -384,9 +389,8 @@ class MavlinkMapper:
 
     def _readings_m(self, distances_cm: list[int]) -> tuple[float, ...]:
         """Centimetres (above max_distance = nothing seen) -> metres on the contract's grid."""
-        d = np.asarray(distances_cm, dtype=np.float64)
-        metres = np.where(d <= self._max_cm, d * 0.01, np.inf)
-        return tuple(float(v) for v in quantise_distances(metres, self.contract))
+        table, inf = self._metres_of_cm, math.inf
+        return tuple(table[c] if 0 <= c < len(table) else inf for c in distances_cm)
 
     @staticmethod
     def _status(value: int) -> RobotStatus:
