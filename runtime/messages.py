@@ -141,6 +141,9 @@ def _check_finite(name: str, value: float, limit: float | None = None) -> None:
 def _check_readings(readings: tuple[float, ...]) -> None:
     if len(readings) != N_READINGS:
         raise MessageError(f"readings must hold {N_READINGS} distances; got {len(readings)}")
+    # checked on every decoded record: one pass for the good case (NaN fails ``>=`` too)
+    if all(isinstance(d, (int, float)) and d >= 0.0 for d in readings):
+        return
     for k, d in enumerate(readings):
         if not isinstance(d, (int, float)) or math.isnan(d) or d < 0.0:
             raise MessageError(f"readings[{k}] must be a distance >= 0 m or inf (nothing seen); got {d!r}")
