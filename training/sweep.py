@@ -121,7 +121,8 @@ class RunResult:
     train_wall_s: float = 0.0
     eval_wall_s: float = 0.0
     episodes: int = 0
-    node: str = ""
+    node: str = ""  # host name of the machine that ran it
+    ray_node: str = ""  # the Ray node id that ran it (two nodes may share a host); "" outside Ray
     evaluation: dict[str, Any] = field(default_factory=dict)  # the EvaluationPlan the score is from
     skipped: bool = False  # already done before this sweep started (resume)
 
@@ -218,6 +219,16 @@ def read_status(folder: Path) -> RunResult | None:
         return None
 
 
+def _ray_node_id() -> str:
+    """The id of the Ray node this process runs on; "" when it is no Ray worker."""
+    import sys
+
+    ray = sys.modules.get("ray")  # never import Ray here: a run outside a sweep must not need it
+    if ray is None or not ray.is_initialized():
+        return ""
+    return str(ray.get_runtime_context().get_node_id())
+
+
 def run_one(task: str, preset: str, seed: int, folder: str, evaluation: dict[str, Any], *,
             workers: int = 0) -> dict[str, Any]:
     """Train, evaluate and record one run; never raises (a failure is a ``failed`` result).
@@ -233,7 +244,8 @@ def run_one(task: str, preset: str, seed: int, folder: str, evaluation: dict[str
     from training.runner import Trainer
 
     path = Path(folder)
-    result = RunResult(task, preset, seed, "failed", folder=str(path), node=platform.node(), evaluation=evaluation)
+    result = RunResult(task, preset, seed, "failed", folder=str(path), node=platform.node(), ray_node=_ray_node_id(),
+                       evaluation=evaluation)
     started = time.monotonic()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
