@@ -45,6 +45,7 @@ from runtime.links import Link, open_link
 from runtime.messages import Heartbeat, NeighbourState, Record, RobotStatus, Role, WheelCommand
 from sim_bridge.sil.config import BridgeConfig, LinkPlan, link_plan
 from sim_bridge.sil.firmware import CommandSnap, FirmwareEmulator, FirmwareSet
+from sim_bridge.sil.observe import BridgeObservers
 from sim_bridge.sil.radio import Radio
 from sim_bridge.sil.summary import EpisodeRecord, TickReport, write_summary
 from sim_bridge.world.env import SwarmEnv
@@ -85,6 +86,7 @@ class Bridge:
         self._end_reason: str | None = None
         self._heartbeat_seq = 0
         self._started = False
+        self.observers = BridgeObservers(contract)  # live view, MCAP recording (sim_bridge.sil.observe)
 
     # ---- lifetime ------------------------------------------------------------------------------
     def open(self) -> "Bridge":
@@ -152,6 +154,8 @@ class Bridge:
         joining = time.monotonic()
         self._join()
         self._started = True
+        if self.observers:
+            self.observers.publish(0, env.sensing, self._robots, self._live(0), (), self._record)
         started = time.monotonic()
         self._join_s = started - joining
         try:
@@ -290,6 +294,8 @@ class Bridge:
         self._tick += 1
         answered = sum(c is not None for c in commands)
         settled = self._record.add(self._tick, info, logged, answered)
+        if self.observers:
+            self.observers.publish(self._tick, env.sensing, self._robots, self._live(self._tick), commands, self._record)
         if on_tick is not None:
             on_tick(TickReport(
                 tick=self._tick, total_discrepancy=info["total_discrepancy"],
