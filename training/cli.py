@@ -122,6 +122,9 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, default=None, help="step limit per test (default max(1000, 60 n))")
     parser.add_argument("--jobs", type=int, default=1, help="processes to spread the tests over (default 1)")
     parser.add_argument("--figures", type=Path, default=None, help="folder for top-view figures of the first seed's tests")
+    parser.add_argument("--animation", type=Path, default=None, metavar="FILE.gif|mp4",
+                        help="write the table's first test (the policy, first fault profile, guard, seed and size, "
+                             "test 1) as an animation: GIF, or MP4 with ffmpeg")
     args = parser.parse_args(argv)
     setup_logging(args, default=logging.WARNING)
     try:
@@ -157,6 +160,10 @@ def eval_main(argv: list[str] | None = None) -> int:
         for path in (args.json, args.figure):
             if path is not None:
                 check_output_path(path)
+        if args.animation is not None:
+            from sim_bridge.world.animation import check_animation_path
+
+            check_animation_path(args.animation)
         grid = GridConfig(
             task=task, seeds=seeds, faults=faults,
             robots=parse_robot_range(args.robots) if args.robots else None,
@@ -171,6 +178,10 @@ def eval_main(argv: list[str] | None = None) -> int:
             args.figures.mkdir(parents=True, exist_ok=True)
             evaluate(policy, EvalConfig(task=task, robots=grid.robots, tests=args.tests, seed=seeds[0], faults=faults[0],
                                         max_steps=args.max_steps), figures_dir=args.figures)
+        if args.animation is not None:
+            from training.eval_animation import animate_first_test
+
+            animation, animated = animate_first_test(policy, grid, args.animation)
     except SwarmError as exc:
         return fail(prog, str(exc))
     print(format_grid_table(task, cells, baseline="rule" if "rule" in specs else None))
@@ -181,6 +192,9 @@ def eval_main(argv: list[str] | None = None) -> int:
     if args.figure is not None:
         grid_figure(task, cells, args.figure)
         print(f"wrote {args.figure}")
+    if args.animation is not None:
+        print(f"wrote {animation} (n={animated.n}, seed {animated.run_seed}, test 1, faults {animated.faults}: "
+              f"D_T/n {animated.initial_discrepancy_per_robot:.2f} -> {animated.final_discrepancy_per_robot:.2f})")
     return 0
 
 

@@ -90,6 +90,9 @@ def _sim_parser() -> argparse.ArgumentParser:
     p.add_argument("--tick-log", type=Path, metavar="FILE", help="JSON lines: ready, one per tick, end (for supervisors)")
     p.add_argument("--no-relay", action="store_true",
                    help="the runtimes have a neighbour link of their own: relay nothing (real time only)")
+    from sim_bridge.sil.views import add_view_options
+
+    add_view_options(p, animation=False)
     return p
 
 
@@ -104,10 +107,13 @@ def sim_main(argv: list[str] | None = None) -> int:
     from sim_bridge.sil.bridge import Bridge
     from sim_bridge.sil.config import BridgeConfig
     from sim_bridge.sil.summary import TickReport, write_summary
+    from sim_bridge.sil.views import attach_views, check_view_options
 
     tick_file = None
+    live_url = None
     try:
         check_output_path(args.json)
+        check_view_options(live_view=args.live_view, mcap=args.mcap)
         key = load_signing_key(None, args.signing_key_file) if args.signing_key_file is not None else None
         config = BridgeConfig(
             task=args.task, n_robots=args.robots, link=args.link, port_base=args.port_base,
@@ -124,6 +130,12 @@ def sim_main(argv: list[str] | None = None) -> int:
             except OSError as exc:
                 raise ConfigError(f"cannot write --tick-log {args.tick_log}: {exc.strerror or exc}") from None
         bridge = Bridge(config).open()
+        try:
+            live_url = attach_views(bridge.observers, run=config.describe(bridge.fault_profile.name),
+                                    live_view=args.live_view, mcap=args.mcap)
+        except BaseException:
+            bridge.close()
+            raise
     except SwarmError as exc:
         if tick_file is not None:
             tick_file.close()
@@ -147,13 +159,20 @@ def sim_main(argv: list[str] | None = None) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_EXIT}
     try:
-        emit({"event": "ready", "link": config.plan.describe(), "ports": config.plan.ports(config.n_robots)})
+        emit({"event": "ready", "link": config.plan.describe(), "ports": config.plan.ports(config.n_robots),
+              "live_view": live_url})
+        if live_url is not None and not args.quiet:
+            print(f"swarm-sim: live view at {live_url}", flush=True)
         if not args.quiet:
             print(f"swarm-sim: {config.task}, {config.n_robots} robots, {config.plan.describe()}, "
                   f"{'lockstep' if config.lockstep else 'real time'}, faults {bridge.fault_profile.name}; waiting for robots",
                   flush=True)
         summary = bridge.run(on_tick)
         write_summary(args.json, summary)
+        bridge.observers.finish(summary)
+        bridge.observers.close()  # the recording's summary section; a failed write exits 1
+        if args.mcap is not None:
+            print(f"swarm-sim: recording {args.mcap}", flush=True)
         emit({"event": "end", "end_reason": summary["end_reason"], "steps": summary["steps"]})
         print(
             f"swarm-sim: {summary['end_reason']} after {summary['steps']} ticks; D_T/n "
@@ -164,6 +183,7 @@ def sim_main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         return fail(prog, str(exc), 1)
     finally:
+        bridge.observers.close(raise_errors=False)
         bridge.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -202,6 +222,9 @@ def _sil_parser() -> argparse.ArgumentParser:
                         "instead of through the bridge's radio; real time, no message faults")
     p.add_argument("--timeout-s", type=float, default=None, metavar="S", help="wall-clock limit of the whole run")
     p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep every process's logs in DIR")
+    from sim_bridge.sil.views import add_view_options
+
+    add_view_options(p, animation=True)
     return p
 
 
@@ -213,15 +236,18 @@ def sil_main(argv: list[str] | None = None) -> int:
     from runtime.links.locality import non_local_addresses
     from sim_bridge.sil.launcher import SilConfig, SilError, SilRun, run_sil
     from sim_bridge.sil.report import format_report
+    from sim_bridge.sil.views import check_view_options, write_run_animation
 
     try:
+        live_view = check_view_options(live_view=args.live_view, mcap=args.mcap, animation=args.animation,
+                                       pick_port=True)
         config = SilConfig(
             task=args.task, n_robots=args.robots, link=args.link, faults=args.faults, steps=args.steps,
             seed=args.seed, lockstep=args.lockstep, model=args.model, port_base=args.port_base,
             signing_key_file=args.signing_key_file, kill=tuple(args.kill), restart=tuple(args.restart),
             cut_links=tuple(args.cut_link), stop_when_settled=not args.no_settle_stop, timeout_s=args.timeout_s,
             work_dir=args.logs, keep_logs=args.logs is not None, neighbour_link=args.neighbour_link,
-            guard=args.guard == "on",
+            guard=args.guard == "on", live_view=live_view, mcap=args.mcap,
         )
     except SwarmError as exc:
         return fail(prog, str(exc))
@@ -255,6 +281,8 @@ def sil_main(argv: list[str] | None = None) -> int:
                   flush=True)
 
     previous = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_EXIT}
+    if live_view is not None:
+        print(f"{prog}: live view at http://{live_view}/", flush=True)
     try:
         report = run_sil(config, json_path=args.json, figure_path=args.figure, on_tick=on_tick, run_hook=hook)
     except KeyboardInterrupt:
@@ -271,6 +299,13 @@ def sil_main(argv: list[str] | None = None) -> int:
     print(format_report(report), flush=True)
     if args.json is not None:
         print(f"  report: {args.json}")
+    if args.mcap is not None:
+        print(f"  recording: {args.mcap}")
+    if args.animation is not None:
+        try:
+            print(f"  animation: {write_run_animation(report.summary, args.animation)}")
+        except SwarmError as exc:
+            return fail(prog, str(exc), 1)
     if report.crashed:
         return 1
     return 0

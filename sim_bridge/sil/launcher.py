@@ -53,6 +53,7 @@ from runtime.links import LinkError, open_link
 from runtime.protocol import SIL_HOST
 from sim_bridge.sil.config import BridgeConfig, LinkPlan
 from sim_bridge.sil.processes import GRACE_S, Child, ChildProcesses
+from sim_bridge.sil.views import bridge_view_argv
 from sim_bridge.sil.report import (
     JsonlFollower,
     SilReport,
@@ -113,6 +114,8 @@ class SilConfig:
     neighbour_link: str | None = None
     runtime_log: bool = True
     guard: bool = True  # the runtimes' safety guard (swarm-runtime --guard)
+    live_view: str | None = None  # the bridge serves its live top view at HOST:PORT (sim_bridge.sil.live_view)
+    mcap: Path | None = None  # the bridge records the run as MCAP (sim_bridge.sil.mcap_log)
 
     def bridge_config(self, signing_key: bytes | None = None) -> BridgeConfig:
         return BridgeConfig(
@@ -328,6 +331,7 @@ class SilRun:
             argv.append("--no-relay")
         for robot_id, tick in cfg.cut_links:
             argv += ["--cut-link", f"{robot_id}@{tick}"]
+        argv += bridge_view_argv(cfg.live_view, cfg.mcap)
         self._bridge = self._children.spawn("bridge", None, argv, self.work_dir / "bridge.log")
 
     def _wait_ready(self) -> None:

@@ -213,14 +213,20 @@ class BridgeObservers:
         for observer in self._observers:
             observer.finish(summary)
 
-    def close(self) -> None:
-        """Close every observer (stop serving, flush and close files); the first error is raised after all closed."""
+    def close(self, *, raise_errors: bool = True) -> None:
+        """Close every observer (stop serving, flush and close files; idempotent).
+
+        The first error is raised after all are closed (``raise_errors=False``: logged, for
+        cleanup after another failure).
+        """
         error: BaseException | None = None
         for observer in self._observers:
             try:
                 observer.close()
             except Exception as exc:
                 error = error or exc
+                if not raise_errors:
+                    log.error("closing %r failed: %s", observer, exc)
         self._observers = []
-        if error is not None:
+        if error is not None and raise_errors:
             raise error
