@@ -60,6 +60,7 @@ class RobotStatus(enum.IntEnum):
     STOPPED_BY_TIMEOUT = 1  # firmware stopped its wheels: no WheelCommand for 0.5 s
     FAULT = 2
     BOOTING = 3
+    SHUTDOWN = 4  # firmware going away for good (SIL: the episode is over); its runtime stops and exits
 
 
 class Role(enum.IntEnum):

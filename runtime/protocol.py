@@ -42,6 +42,24 @@ __all__ = [
     "CAN_AUTH_WINDOW_S",
     "CAN_REASSEMBLY_TIMEOUT_S",
     "CAN_TRANSFERS_PER_STREAM",
+    "MAVLINK_COMPONENT_FIRMWARE",
+    "MAVLINK_COMPONENT_RUNTIME",
+    "MAVLINK_COMPONENT_NEIGHBOUR",
+    "MAVLINK_COMPONENT_BRIDGE",
+    "MAVLINK_COMPONENT_TESTER",
+    "MAVLINK_FIRMWARE_TYPE",
+    "MAVLINK_FIRMWARE_AUTOPILOT",
+    "MAVLINK_FIRMWARE_BASE_MODE",
+    "MAVLINK_FIRMWARE_ARMED_FLAG",
+    "MAVLINK_FIRMWARE_CUSTOM_MODE",
+    "MAVLINK_RUNTIME_TYPE",
+    "MAVLINK_BRIDGE_TYPE",
+    "MAVLINK_NOT_AN_AUTOPILOT",
+    "MAVLINK_VELOCITY_FRAMES",
+    "MAVLINK_DEFAULT_VELOCITY_FRAME",
+    "MAVLINK_BODY_VELOCITY_FRAMES",
+    "MAVLINK_WORLD_VELOCITY_FRAMES",
+    "EARTH_RADIUS_M",
     "check_port_base",
     "sil_firmware_address",
 ]
@@ -104,6 +122,63 @@ CAN_AUTH_FRESHNESS_UNIT_S = 0.001
 #: A receiver refuses an authenticated record whose freshness lies further than this from
 #: its own clock, either way (stale, or from a clock running ahead).
 CAN_AUTH_WINDOW_S = 2.0
+
+
+# ---- MAVLink identities (docs/protocol_mavlink.md sections 2 and 5.1) --------------------------
+# The numbers are common.xml's; written here (not imported from the 1.8 MB generated dialect) so
+# that ``import runtime.protocol`` stays light.  tests/runtime/test_mavlink_link.py checks them
+# against the dialect.
+#: Component id of the robot firmware: MAV_COMP_ID_AUTOPILOT1, the component a ground station
+#: shows as the vehicle.  The SIL bridge sends what the firmware it plays says (SensorFrames,
+#: firmware Heartbeats, ground-station telemetry) with this component id too.
+MAVLINK_COMPONENT_FIRMWARE = 1
+#: Component id of the per-robot runtime: MAV_COMP_ID_ONBOARD_COMPUTER (a companion computer).
+MAVLINK_COMPONENT_RUNTIME = 191
+#: Component id of a runtime's neighbour channel: MAV_COMP_ID_ONBOARD_COMPUTER2.
+MAVLINK_COMPONENT_NEIGHBOUR = 192
+#: Component id of the SIL bridge speaking as itself (relayed states, round markers): MAV_COMP_ID_UDP_BRIDGE.
+MAVLINK_COMPONENT_BRIDGE = 240
+#: Component id of test tools and fault injectors (the one ground stations use): MAV_COMP_ID_MISSIONPLANNER.
+MAVLINK_COMPONENT_TESTER = 190
+#: HEARTBEAT.type of the firmware: MAV_TYPE_GROUND_ROVER.
+MAVLINK_FIRMWARE_TYPE = 10
+#: HEARTBEAT.autopilot of the firmware: MAV_AUTOPILOT_GENERIC.  A ground station then uses only
+#: the common protocol; claiming ArduPilot (3) or PX4 (12) would make it ask for their
+#: parameters, missions and modes, which a swarm firmware does not implement.
+MAVLINK_FIRMWARE_AUTOPILOT = 0
+#: HEARTBEAT.base_mode of the firmware: MAV_MODE_FLAG_CUSTOM_MODE_ENABLED (1) | MAV_MODE_FLAG_GUIDED_ENABLED
+#: (8): an external computer (the runtime) commands the vehicle; custom_mode says which mode.
+MAVLINK_FIRMWARE_BASE_MODE = 1 | 8
+#: MAV_MODE_FLAG_SAFETY_ARMED, added to base_mode while the firmware's status is OK (its wheels
+#: follow commands); cleared while the watchdog holds them, at a fault, booting, shutting down.
+MAVLINK_FIRMWARE_ARMED_FLAG = 128
+#: HEARTBEAT.custom_mode of the firmware: one fixed mode, the number ArduPilot Rover gives GUIDED
+#: (the mode in which it obeys SET_POSITION_TARGET_LOCAL_NED), so pymavlink/MAVProxy, which read a
+#: GROUND_ROVER's custom_mode with Rover's mode table, show "GUIDED".  Never a counter.
+MAVLINK_FIRMWARE_CUSTOM_MODE = 15
+#: HEARTBEAT.type of the runtime: MAV_TYPE_ONBOARD_CONTROLLER (ground stations list no vehicle for it).
+MAVLINK_RUNTIME_TYPE = 18
+#: HEARTBEAT.type of the SIL bridge's own heartbeats (the lockstep round marker): MAV_TYPE_GCS,
+#: which ground stations skip when they look for vehicles.
+MAVLINK_BRIDGE_TYPE = 6
+#: HEARTBEAT.autopilot of everything that is no autopilot (runtime, bridge): MAV_AUTOPILOT_INVALID.
+MAVLINK_NOT_AN_AUTOPILOT = 8
+
+# ---- MAVLink velocity frames of a WheelCommand (docs/protocol_mavlink.md section 5.3) ---------
+#: ``--mavlink-frame`` name -> SET_POSITION_TARGET_LOCAL_NED.coordinate_frame a runtime sends.
+MAVLINK_VELOCITY_FRAMES = {"body_ned": 8, "body_frd": 12, "local_ned": 1}
+#: The frame sent unless told otherwise: MAV_FRAME_BODY_NED, the one body frame both ArduPilot
+#: Rover (frames 1, 7, 8, 9) and PX4 (1, 8) accept; for velocities it means body axes.
+MAVLINK_DEFAULT_VELOCITY_FRAME = "body_ned"
+#: Frames whose vx is the forward speed (BODY_NED, BODY_OFFSET_NED, BODY_FRD): accepted by firmware.
+MAVLINK_BODY_VELOCITY_FRAMES = (8, 9, 12)
+#: Frames whose (vx, vy) is a world velocity, north and east (LOCAL_NED, LOCAL_OFFSET_NED): accepted
+#: by firmware, which projects it on the robot's heading.
+MAVLINK_WORLD_VELOCITY_FRAMES = (1, 7)
+
+#: Earth radius of the flat-earth map projection (WGS-84 equatorial, m) that turns twin
+#: positions into GLOBAL_POSITION_INT around an ``--origin``.
+EARTH_RADIUS_M = 6378137.0
 
 
 def check_port_base(port_base: int, n_robots: int) -> int:

@@ -223,7 +223,13 @@ class MavlinkCodec:
     (default: one of its own); the codec holds a signing link id in it until :meth:`release`.
 
     A bridge may be given a ``robot_id``: it then answers only that robot's runtime (see
-    :meth:`answers_to`), as the bridge's link for one robot's firmware does.
+    :meth:`answers_to`), as the bridge's link for one robot's firmware does.  What a bridge
+    says *for* the firmware it plays -- SensorFrames and firmware Heartbeats -- goes out
+    with the firmware's component id (1), so a ground station sees the vehicle it would see
+    on a real robot; what it says as itself (relayed states, round markers, answers to
+    duplicates) goes out as the bridge (240).  ``velocity_frame``: the coordinate_frame of
+    the WheelCommands this end sends (:mod:`~runtime.links.mavlink_velocity`; default
+    ``body_ned``); every accepted frame is decoded.
     ``frame_templates``: where NeighbourState frames packed once are kept (default: the
     process's, :func:`process_frame_templates`).
     """
@@ -240,6 +246,7 @@ class MavlinkCodec:
         monotonic: Callable[[], float] = time.monotonic,
         replay_guard: ReplayGuard | None = None,
         frame_templates: FrameTemplates | None = None,
+        velocity_frame: str | int | None = None,
     ) -> None:
         self.role = _parse_role(role)
         if robot_id is None and self.role.needs_robot_id:
@@ -258,7 +265,7 @@ class MavlinkCodec:
         self.signing = signing
         self.counters = CodecCounters()
         self.framer = MavlinkFramer(stream=framing == "stream")
-        self.mapper = MavlinkMapper(contract, monotonic)
+        self.mapper = MavlinkMapper(contract, monotonic, velocity_frame)
         self._assembler = SensorFrameAssembler(contract.n_sensors)
         self._signer: FrameSigner | None = None
         self._verifier: FrameVerifier | None = None
@@ -272,7 +279,7 @@ class MavlinkCodec:
             self._verifier = FrameVerifier(signing, clock, self._guard, self.signing_link_id)
         # packs every frame (its srcSystem and seq are set per frame)
         self._packer = dialect.MAVLink(None, srcSystem=robot_id or 0, srcComponent=self.component_id)
-        self._tx_seq: dict[int, int] = {}
+        self._tx_seq: dict[tuple[int, int], int] = {}  # (system id, component id) -> next header seq
         self._templates = frame_templates if frame_templates is not None else process_frame_templates()
         self._template_scope = self._templates.scope(contract, self.component_id)
         self._rx_seq: dict[tuple[int, int], int] = {}
@@ -300,18 +307,28 @@ class MavlinkCodec:
             )
         if isinstance(record, NeighbourState):
             return [self._neighbour_frame(record, sysid)]
-        return [self._frame(msg, sysid) for msg in self.mapper.messages(record)]
+        component = self._component_of(record)
+        return [self._frame(msg, sysid, component) for msg in self.mapper.messages(record)]
+
+    def _component_of(self, record: Record) -> int:
+        """The component a record goes out as: a bridge speaks for the firmware it plays as the firmware."""
+        if self.role is Role.BRIDGE and (
+            isinstance(record, SensorFrame) or (isinstance(record, Heartbeat) and record.role is Role.FIRMWARE)
+        ):
+            return COMPONENT_FIRMWARE
+        return self.component_id
 
     def _neighbour_frame(self, state: NeighbourState, sysid: int) -> bytes:
         """A NeighbourState's frame from its template (:class:`FrameTemplates`): this link's seq, CRC, signature."""
         template = self._templates.get(self._template_scope, state)
         if template is None:
             (msg,) = self.mapper.messages(state)
-            template = self._pack(msg, sysid, 0)
+            template = self._pack(msg, sysid, 0, self.component_id)
             self._templates.put(self._template_scope, state, template)
         frame = bytearray(template)
-        frame[_SEQ_BYTE] = self._tx_seq.get(sysid, 0)
-        self._tx_seq[sysid] = (frame[_SEQ_BYTE] + 1) % 256
+        stream = (sysid, self.component_id)
+        frame[_SEQ_BYTE] = self._tx_seq.get(stream, 0)
+        self._tx_seq[stream] = (frame[_SEQ_BYTE] + 1) % 256
         if self._signer is not None:
             return self._signer.sign(frame, _NEIGHBOUR_CRC_EXTRA)  # sets the SIGNED flag and redoes the CRC
         frame[-CRC_LEN:] = frame_crc(frame[1:-CRC_LEN], _NEIGHBOUR_CRC_EXTRA).to_bytes(CRC_LEN, "little")
@@ -321,26 +338,35 @@ class MavlinkCodec:
         """``record`` exactly as a receiver decodes it: see :meth:`MavlinkMapper.quantise`."""
         return self.mapper.quantise(record)
 
-    def encode_message(self, msg: Any, system_id: int | None = None) -> bytes:
-        """One frame for any message of the swarm dialect, with this link's ids, seq and signing."""
+    def encode_message(self, msg: Any, system_id: int | None = None, component_id: int | None = None) -> bytes:
+        """One frame for any message of the swarm dialect, with this link's ids, seq and signing.
+
+        ``system_id`` / ``component_id`` default to this end's; a bridge sends a robot's
+        telemetry (GLOBAL_POSITION_INT, STATUSTEXT) as that robot's firmware (component 1).
+        """
         sysid = self.robot_id if system_id is None else system_id
         if sysid is None or not 1 <= sysid <= 255:
             raise MessageError(f"encode_message needs a system id in 1..255; got {sysid!r}")
-        return self._frame(msg, sysid)
+        component = self.component_id if component_id is None else component_id
+        if not 0 <= component <= 255:
+            raise MessageError(f"encode_message needs a component id in 0..255; got {component!r}")
+        return self._frame(msg, sysid, component)
 
-    def _frame(self, msg: Any, sysid: int) -> bytes:
-        seq = self._tx_seq.get(sysid, 0)
-        frame = self._pack(msg, sysid, seq)
-        self._tx_seq[sysid] = (seq + 1) % 256
+    def _frame(self, msg: Any, sysid: int, component: int | None = None) -> bytes:
+        component = self.component_id if component is None else component
+        stream = (sysid, component)
+        seq = self._tx_seq.get(stream, 0)
+        frame = self._pack(msg, sysid, seq, component)
+        self._tx_seq[stream] = (seq + 1) % 256
         if self._signer is not None:
             frame = self._signer.sign(frame, msg.crc_extra)
         return frame
 
-    def _pack(self, msg: Any, sysid: int, seq: int) -> bytes:
-        """One unsigned frame of ``msg`` from ``sysid`` and this end's component with header seq ``seq``."""
+    def _pack(self, msg: Any, sysid: int, seq: int, component: int) -> bytes:
+        """One unsigned frame of ``msg`` from ``sysid`` and ``component`` with header seq ``seq``."""
         packer = self._packer
         packer.srcSystem = sysid
-        packer.srcComponent = self.component_id
+        packer.srcComponent = component
         packer.seq = seq
         try:
             return msg.pack(packer)

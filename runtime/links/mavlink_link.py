@@ -19,7 +19,9 @@ makes a ``udpin`` bridge link answer only that robot's runtime),
 default: the one every link of this process shares, so a frame accepted on one link is a
 replay on all of them; give each simulated device its own when several share a process),
 ``interface`` (multicast: the IPv4 address of the interface to use, default: the kernel's
-choice), ``contract``, ``accept`` (receive filter, as every link).
+choice), ``velocity_frame`` (the coordinate_frame of the WheelCommands this end sends:
+``body_ned`` (default), ``body_frd`` or ``local_ned``; see
+:mod:`~runtime.links.mavlink_velocity`), ``contract``, ``accept`` (receive filter, as every link).
 
 Each record is sent as one datagram holding all its MAVLink frames (a SensorFrame is
 11 frames), so UDP loses or delivers a record whole; :meth:`~runtime.links.base.Link.send_many`
@@ -93,7 +95,7 @@ _LATE_READS = 64
 _WAIT_SLICE_S = 0.25
 _OPTIONS = (
     "robot_id", "role", "signing_key", "signing_key_file", "signing_link_id", "signing_max_future_s",
-    "replay_guard", "interface", "contract", "accept", "clock",
+    "replay_guard", "interface", "contract", "accept", "clock", "velocity_frame",
 )
 
 
@@ -192,6 +194,7 @@ class MavlinkLink(Link):
         contract: Contract = CONTRACT_V1,
         accept: Callable[[Record], bool] | None = None,
         clock: Callable[[], float] = time.time,
+        velocity_frame: str | int | None = None,
         **unknown: Any,
     ) -> None:
         if unknown:
@@ -215,6 +218,7 @@ class MavlinkLink(Link):
             framing="stream" if kind == "serial" else "datagram",
             clock=clock,
             replay_guard=replay_guard,
+            velocity_frame=velocity_frame,
         )
         self._queue: collections.deque[Decoded] = collections.deque()
         self._send_lock = threading.Lock()
@@ -297,11 +301,14 @@ class MavlinkLink(Link):
             return
         self._count_sent(records)
 
-    def send_message(self, message: Any) -> None:
-        """Send any message of the swarm dialect (e.g. STATUSTEXT) with this link's ids and signing."""
+    def send_message(self, message: Any, system_id: int | None = None, component_id: int | None = None) -> None:
+        """Send any message of the swarm dialect (e.g. STATUSTEXT) with this link's ids and signing.
+
+        ``system_id`` / ``component_id`` override the ids (:meth:`MavlinkCodec.encode_message`).
+        """
         self._check_open()
         with self._send_lock:
-            self._transmit(self.codec.encode_message(message))
+            self._transmit(self.codec.encode_message(message, system_id, component_id))
 
     def simulate_loss(self, records: int = 1) -> None:
         """Fault injection: the next ``records`` sends are encoded but not transmitted.

@@ -3,28 +3,35 @@
 =================  ==========================================================================
 record             MAVLink 2 messages (swarm dialect = common.xml + SWARM_* messages)
 =================  ==========================================================================
-Heartbeat          HEARTBEAT (type = the sender's role, custom_mode = record seq,
+Heartbeat          HEARTBEAT (type = the sender's role; firmware: a standard vehicle
+                   heartbeat, fixed mode; runtime, bridge: custom_mode = record seq;
                    instance in 4 bytes after the standard payload)
 SensorFrame        8 x DISTANCE_SENSOR (id 0..7, cm), LOCAL_POSITION_NED (x, y),
                    ATTITUDE (yaw), then SWARM_SENSOR_FRAME (end marker: seq, status, parts)
-WheelCommand       SET_POSITION_TARGET_LOCAL_NED, MAV_FRAME_BODY_FRD, vx and yaw_rate
+WheelCommand       SET_POSITION_TARGET_LOCAL_NED, vx (vy) and yaw_rate in the link's velocity
+                   frame (default MAV_FRAME_BODY_NED; :mod:`~runtime.links.mavlink_velocity`)
 NeighbourState     SWARM_NEIGHBOUR_STATE
 =================  ==========================================================================
 
 ``docs/protocol_mavlink.md`` section 5 is the specification.  :class:`MavlinkMapper` holds
-no link state: only the contract's units (centimetre readings within its range) and the
-clock that stamps a WheelCommand's ``time_boot_ms``.  Which end sends or may receive what
+the contract's units (centimetre readings within its range), the clock that stamps a
+WheelCommand's ``time_boot_ms``, the velocity frame its WheelCommands use and the
+:class:`~runtime.links.mavlink_velocity.HeadingMemory` a world frame needs (the codec notes
+every SensorFrame it sends or receives there).  Which end sends or may receive what
 is the codec's business (:mod:`runtime.links.mavlink_codec`); the parts of a SensorFrame are
 gathered by :mod:`runtime.links.mavlink_assembly` before :meth:`MavlinkMapper.sensor_frame`.
 
 Departures from plain MAVLink practice, all documented in the protocol page: the action
 index and the 32-bit record seq of a WheelCommand ride in the position fields of
-SET_POSITION_TARGET_LOCAL_NED that its type_mask marks as ignored; HEARTBEAT's
-custom_mode carries the record seq, and the Heartbeat's instance nonce rides in four bytes
+SET_POSITION_TARGET_LOCAL_NED that its type_mask marks as ignored; the HEARTBEAT of a
+runtime or of the bridge (types a ground station lists no vehicle for) carries the record seq
+in custom_mode, while the firmware's is a vehicle heartbeat in one fixed mode whose seq rides
+after the standard fields; the Heartbeat's instance nonce rides in four bytes
 after HEARTBEAT's nine (:class:`HeartbeatWithInstance`): where a MAVLink 2 extension field
 would be, so a ground station's parser, which reads a message's known length and ignores
-what follows, sees a standard HEARTBEAT.  A Heartbeat without an instance (0) packs to
-exactly the bytes of a standard HEARTBEAT (MAVLink 2 drops trailing zero bytes).
+what follows, sees a standard HEARTBEAT.  A Heartbeat without an instance (0) -- and, from
+the firmware, with seq 0 -- packs to exactly the bytes of a standard HEARTBEAT (MAVLink 2
+drops trailing zero bytes).
 """
 
 from __future__ import annotations
@@ -42,6 +49,13 @@ from runtime.contract import CONTRACT_V1, Contract, quantise_distances
 from runtime.links.base import MalformedFrame
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_assembly import FLAG_POSE_VALID, PARTS_POSE, CollectedFrame, distance_parts
+from runtime.links.mavlink_velocity import (
+    ACCEPTED_FRAMES,
+    HeadingMemory,
+    forward_speed,
+    parse_velocity_frame,
+    velocity_components,
+)
 from runtime.messages import (
     BROADCAST_ID,
     Heartbeat,
@@ -52,6 +66,21 @@ from runtime.messages import (
     Role,
     SensorFrame,
     WheelCommand,
+)
+from runtime.protocol import (
+    MAVLINK_BRIDGE_TYPE,
+    MAVLINK_COMPONENT_BRIDGE,
+    MAVLINK_COMPONENT_FIRMWARE,
+    MAVLINK_COMPONENT_NEIGHBOUR,
+    MAVLINK_COMPONENT_RUNTIME,
+    MAVLINK_COMPONENT_TESTER,
+    MAVLINK_FIRMWARE_ARMED_FLAG,
+    MAVLINK_FIRMWARE_AUTOPILOT,
+    MAVLINK_FIRMWARE_BASE_MODE,
+    MAVLINK_FIRMWARE_CUSTOM_MODE,
+    MAVLINK_FIRMWARE_TYPE,
+    MAVLINK_NOT_AN_AUTOPILOT,
+    MAVLINK_RUNTIME_TYPE,
 )
 
 __all__ = [
@@ -64,20 +93,21 @@ __all__ = [
     "WHEEL_COMMAND_TYPE_MASK",
     "HeartbeatWithInstance",
     "heartbeat_instance",
+    "heartbeat_counter",
     "MavlinkMapper",
 ]
 
-# ---- roles <-> component ids ------------------------------------------------------------------
+# ---- roles <-> component ids (their one home: runtime.protocol) ------------------------------
 #: robot firmware (the wheels and sensors): the vehicle's autopilot
-COMPONENT_FIRMWARE = dialect.MAV_COMP_ID_AUTOPILOT1
+COMPONENT_FIRMWARE = MAVLINK_COMPONENT_FIRMWARE
 #: per-robot runtime (policy) talking to its firmware: a companion computer
-COMPONENT_RUNTIME = dialect.MAV_COMP_ID_ONBOARD_COMPUTER
+COMPONENT_RUNTIME = MAVLINK_COMPONENT_RUNTIME
 #: the runtime's neighbour channel (NeighbourState broadcasts)
-COMPONENT_NEIGHBOUR = dialect.MAV_COMP_ID_ONBOARD_COMPUTER2
-#: the SIL bridge when it speaks as itself (radio between runtimes)
-COMPONENT_BRIDGE = dialect.MAV_COMP_ID_UDP_BRIDGE
+COMPONENT_NEIGHBOUR = MAVLINK_COMPONENT_NEIGHBOUR
+#: the SIL bridge when it speaks as itself (radio between runtimes, round markers)
+COMPONENT_BRIDGE = MAVLINK_COMPONENT_BRIDGE
 #: test tools and fault injectors (same id ground stations use)
-COMPONENT_TESTER = dialect.MAV_COMP_ID_MISSIONPLANNER
+COMPONENT_TESTER = MAVLINK_COMPONENT_TESTER
 #: The component id of every frame a link of each role sends (the roles MAVLink links take).
 ROLE_COMPONENT: dict[Role, int] = {
     Role.RUNTIME: COMPONENT_RUNTIME,
@@ -89,9 +119,9 @@ ROLE_COMPONENT: dict[Role, int] = {
 # ---- record fields <-> message fields --------------------------------------------------------
 #: HEARTBEAT.type of each role that sends Heartbeats
 _HEARTBEAT_TYPE = {
-    Role.FIRMWARE: dialect.MAV_TYPE_GROUND_ROVER,
-    Role.RUNTIME: dialect.MAV_TYPE_ONBOARD_CONTROLLER,
-    Role.BRIDGE: dialect.MAV_TYPE_GCS,
+    Role.FIRMWARE: MAVLINK_FIRMWARE_TYPE,
+    Role.RUNTIME: MAVLINK_RUNTIME_TYPE,
+    Role.BRIDGE: MAVLINK_BRIDGE_TYPE,
 }
 _HEARTBEAT_ROLE = {v: k for k, v in _HEARTBEAT_TYPE.items()}
 #: the Heartbeat's instance nonce: uint32 little-endian right after HEARTBEAT's standard payload
@@ -103,31 +133,46 @@ _MAVLINK2_HEADER_BYTES = 10
 class HeartbeatWithInstance(dialect.MAVLink_heartbeat_message):
     """HEARTBEAT plus the sender's instance nonce in the four payload bytes after the standard nine.
 
-    Same message id and CRC_EXTRA (the CRC covers whatever payload is sent), so every
-    MAVLink 2 receiver accepts the frame; those that know only the standard fields read
-    them and ignore the rest, as they do with extension fields they do not know.
+    ``counter`` (a firmware heartbeat's record seq, which its custom_mode -- the vehicle's
+    mode -- cannot carry) follows in four more bytes.  Same message id and CRC_EXTRA (the
+    CRC covers whatever payload is sent), so every MAVLink 2 receiver accepts the frame;
+    those that know only the standard fields read them and ignore the rest, as they do with
+    extension fields they do not know.
     """
 
-    def __init__(self, instance: int, **fields: int) -> None:
+    def __init__(self, instance: int, counter: int | None = None, **fields: int) -> None:
         super().__init__(**fields)
         self.instance = instance
+        self.counter = counter
 
     def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
         standard = self.unpacker.pack(self.custom_mode, self.type, self.autopilot, self.base_mode,
                                       self.system_status, self.mavlink_version)
-        return self._pack(mav, self.crc_extra, standard + _INSTANCE.pack(self.instance), force_mavlink1=force_mavlink1)
+        extra = _INSTANCE.pack(self.instance) + (b"" if self.counter is None else _INSTANCE.pack(self.counter))
+        return self._pack(mav, self.crc_extra, standard + extra, force_mavlink1=force_mavlink1)
+
+
+def _heartbeat_word(frame: bytes, offset: int) -> int:
+    """The uint32 at ``offset`` in a HEARTBEAT frame's payload; 0 where the payload ends before it."""
+    payload = frame[_MAVLINK2_HEADER_BYTES : _MAVLINK2_HEADER_BYTES + frame[1]]
+    extra = bytes(payload[offset : offset + _INSTANCE.size])
+    return _INSTANCE.unpack(extra.ljust(_INSTANCE.size, b"\x00"))[0]  # trailing zero bytes were dropped
 
 
 def heartbeat_instance(frame: bytes) -> int:
     """The instance nonce in a MAVLink 2 HEARTBEAT frame: 0 when its payload ends at (or before) the standard fields."""
-    payload = frame[_MAVLINK2_HEADER_BYTES : _MAVLINK2_HEADER_BYTES + frame[1]]
-    extra = bytes(payload[_HEARTBEAT_PAYLOAD_BYTES : _HEARTBEAT_PAYLOAD_BYTES + _INSTANCE.size])
-    return _INSTANCE.unpack(extra.ljust(_INSTANCE.size, b"\x00"))[0]  # trailing zero bytes were dropped
+    return _heartbeat_word(frame, _HEARTBEAT_PAYLOAD_BYTES)
+
+
+def heartbeat_counter(frame: bytes) -> int:
+    """A firmware HEARTBEAT's record seq (payload bytes 13..16): 0 from a sender that sends none (any autopilot)."""
+    return _heartbeat_word(frame, _HEARTBEAT_PAYLOAD_BYTES + _INSTANCE.size)
 _STATUS_STATE = {
     RobotStatus.OK: dialect.MAV_STATE_ACTIVE,
     RobotStatus.STOPPED_BY_TIMEOUT: dialect.MAV_STATE_CRITICAL,
     RobotStatus.FAULT: dialect.MAV_STATE_EMERGENCY,
     RobotStatus.BOOTING: dialect.MAV_STATE_BOOT,
+    RobotStatus.SHUTDOWN: dialect.MAV_STATE_POWEROFF,
 }
 #: every MAV_STATE a foreign sender might use, mapped to the nearest RobotStatus
 _STATE_STATUS = {
@@ -138,7 +183,7 @@ _STATE_STATUS = {
     dialect.MAV_STATE_ACTIVE: RobotStatus.OK,
     dialect.MAV_STATE_CRITICAL: RobotStatus.STOPPED_BY_TIMEOUT,
     dialect.MAV_STATE_EMERGENCY: RobotStatus.FAULT,
-    dialect.MAV_STATE_POWEROFF: RobotStatus.FAULT,
+    dialect.MAV_STATE_POWEROFF: RobotStatus.SHUTDOWN,
     dialect.MAV_STATE_FLIGHT_TERMINATION: RobotStatus.FAULT,
 }
 
@@ -154,8 +199,6 @@ WHEEL_COMMAND_TYPE_MASK = (
     | dialect.POSITION_TARGET_TYPEMASK_YAW_IGNORE
 )
 _WHEEL_REQUIRED_FIELDS = dialect.POSITION_TARGET_TYPEMASK_VX_IGNORE | dialect.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-#: body frames accepted for a WheelCommand (BODY_NED/BODY_OFFSET_NED: older senders; same meaning for velocities)
-_BODY_FRAMES = (dialect.MAV_FRAME_BODY_FRD, dialect.MAV_FRAME_BODY_NED, dialect.MAV_FRAME_BODY_OFFSET_NED)
 _UINT32_LIMIT = 1 << 32
 
 
@@ -168,11 +211,18 @@ class MavlinkMapper:
     """Records <-> MAVLink messages for one contract (see the module docstring).
 
     ``monotonic`` (seconds) is the clock whose time since construction stamps the
-    ``time_boot_ms`` of a WheelCommand (the record has no time of its own).
+    ``time_boot_ms`` of a WheelCommand (the record has no time of its own).  ``velocity_frame``:
+    the coordinate_frame of the WheelCommands it maps (a ``--mavlink-frame`` name or the MAV_FRAME
+    number; default ``body_ned``); every frame of
+    :data:`~runtime.links.mavlink_velocity.ACCEPTED_FRAMES` is decoded, whichever is set.
+    :attr:`headings` holds the yaw of the SensorFrames seen, for the world frames.
     """
 
-    def __init__(self, contract: Contract = CONTRACT_V1, monotonic: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, contract: Contract = CONTRACT_V1, monotonic: Callable[[], float] = time.monotonic,
+                 velocity_frame: str | int | None = None) -> None:
         self.contract = contract
+        self.velocity_frame = parse_velocity_frame(velocity_frame)
+        self.headings = HeadingMemory()
         self._monotonic = monotonic
         self._t0 = monotonic()
         self._max_cm = int(round(contract.range_max_m * 100.0))
@@ -218,8 +268,11 @@ class MavlinkMapper:
                 pose=tuple(_f32(p) for p in record.pose),
             )
         if isinstance(record, WheelCommand):
+            yaw = self.headings.yaw(record.robot_id, record.seq)
+            vx, vy = velocity_components(self.velocity_frame, record.linear_mps, yaw)
             return dataclasses.replace(
-                record, linear_mps=_f32(record.linear_mps), angular_radps=-_f32(-record.angular_radps)
+                record, linear_mps=forward_speed(self.velocity_frame, vx, vy, yaw),
+                angular_radps=-_f32(-record.angular_radps),
             )
         return record
 
@@ -241,6 +294,8 @@ class MavlinkMapper:
                 )
             )
         x, y, yaw = frame.pose
+        if frame.pose_valid:
+            self.headings.note(frame.robot_id, frame.seq, yaw)  # a world-frame command answering it needs it
         # world (x forward, y left, z up, yaw ccw) -> NED (north = +x, east = -y, down = -z): negations are exact
         msgs.append(dialect.MAVLink_local_position_ned_message(t_ms, x, -y, 0.0, 0.0, 0.0, 0.0))
         msgs.append(dialect.MAVLink_attitude_message(t_ms, 0.0, 0.0, -yaw, 0.0, 0.0, 0.0))
@@ -256,18 +311,19 @@ class MavlinkMapper:
         return msgs
 
     def _wheel_command_message(self, cmd: WheelCommand) -> Any:
+        vx, vy = velocity_components(self.velocity_frame, cmd.linear_mps, self.headings.yaw(cmd.robot_id, cmd.seq))
         return dialect.MAVLink_set_position_target_local_ned_message(
             time_boot_ms=int((self._monotonic() - self._t0) * 1000.0) % _UINT32_LIMIT,
             target_system=cmd.robot_id,
             target_component=COMPONENT_FIRMWARE,
-            coordinate_frame=dialect.MAV_FRAME_BODY_FRD,
+            coordinate_frame=self.velocity_frame,
             type_mask=WHEEL_COMMAND_TYPE_MASK,
             # ignored by type_mask; carry the action and the 32-bit seq exactly (small ints in float32)
             x=float(cmd.action + 1),
             y=float(cmd.seq >> 16),
             z=float(cmd.seq & 0xFFFF),
-            vx=cmd.linear_mps,
-            vy=0.0,
+            vx=vx,
+            vy=vy,
             vz=0.0,
             afx=0.0,
             afy=0.0,
@@ -289,10 +345,20 @@ class MavlinkMapper:
         )
 
     def _heartbeat_message(self, hb: Heartbeat) -> Any:
+        if hb.role is Role.FIRMWARE:
+            # what a ground station takes for a vehicle: a rover in one fixed mode, armed while it drives
+            armed = MAVLINK_FIRMWARE_ARMED_FLAG if hb.status is RobotStatus.OK else 0
+            return HeartbeatWithInstance(
+                hb.instance, hb.seq, type=MAVLINK_FIRMWARE_TYPE, autopilot=MAVLINK_FIRMWARE_AUTOPILOT,
+                base_mode=MAVLINK_FIRMWARE_BASE_MODE | armed, custom_mode=MAVLINK_FIRMWARE_CUSTOM_MODE,
+                system_status=_STATUS_STATE[hb.status], mavlink_version=3,
+            )
+        # runtime and bridge: types ground stations skip, so custom_mode may carry the record seq
+        # (the bridge's is the lockstep round marker's tick)
         return HeartbeatWithInstance(
             hb.instance,
             type=_HEARTBEAT_TYPE[hb.role],
-            autopilot=dialect.MAV_AUTOPILOT_GENERIC if hb.role is Role.FIRMWARE else dialect.MAV_AUTOPILOT_INVALID,
+            autopilot=MAVLINK_NOT_AN_AUTOPILOT,
             base_mode=dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
             custom_mode=hb.seq,
             system_status=_STATUS_STATE[hb.status],
@@ -310,18 +376,21 @@ class MavlinkMapper:
         if status is None:
             raise MalformedFrame(f"HEARTBEAT.system_status {msg.system_status} is no MAV_STATE")
         instance = heartbeat_instance(frame) if frame else 0
-        return Heartbeat(robot_id=system_id, seq=msg.custom_mode, role=role, status=status, instance=instance)
+        # a vehicle's custom_mode is its mode, never a count: the firmware's seq rides after the instance
+        seq = (heartbeat_counter(frame) if frame else 0) if role is Role.FIRMWARE else msg.custom_mode
+        return Heartbeat(robot_id=system_id, seq=seq, role=role, status=status, instance=instance)
 
     def wheel_command(self, msg: Any, system_id: int, robot_id: int | None) -> WheelCommand:
-        """The WheelCommand of a SET_POSITION_TARGET_LOCAL_NED.
+        """The WheelCommand of a SET_POSITION_TARGET_LOCAL_NED, in any frame of ``ACCEPTED_FRAMES``.
 
         A command to every robot (target_system 0) is for ``robot_id`` (the receiving
-        end's), or for the sending system when the receiver speaks for no one robot.
+        end's), or for the sending system when the receiver speaks for no one robot.  A
+        world-frame velocity is projected on the heading of the SensorFrame it answers.
         """
-        if msg.coordinate_frame not in _BODY_FRAMES:
+        if msg.coordinate_frame not in ACCEPTED_FRAMES:
             raise MalformedFrame(
-                f"SET_POSITION_TARGET_LOCAL_NED.coordinate_frame {msg.coordinate_frame} is no body frame "
-                f"(valid: {', '.join(str(f) for f in _BODY_FRAMES)})"
+                f"SET_POSITION_TARGET_LOCAL_NED.coordinate_frame {msg.coordinate_frame} is no velocity frame "
+                f"of the protocol (valid: {', '.join(str(f) for f in ACCEPTED_FRAMES)})"
             )
         if msg.type_mask & _WHEEL_REQUIRED_FIELDS:
             raise MalformedFrame(f"SET_POSITION_TARGET_LOCAL_NED.type_mask 0x{msg.type_mask:x} ignores vx or yaw_rate")
@@ -331,10 +400,12 @@ class MavlinkMapper:
         if not (hi.is_integer() and lo.is_integer() and 0 <= hi <= 0xFFFF and 0 <= lo <= 0xFFFF):
             raise MalformedFrame(f"seq fields y={hi!r}, z={lo!r} are not 16-bit integers")
         target = msg.target_system
+        commanded = target if target != BROADCAST_ID else (robot_id or system_id)
+        seq = (int(hi) << 16) | int(lo)
         return WheelCommand(
-            robot_id=target if target != BROADCAST_ID else (robot_id or system_id),
-            seq=(int(hi) << 16) | int(lo),
-            linear_mps=msg.vx,
+            robot_id=commanded,
+            seq=seq,
+            linear_mps=forward_speed(msg.coordinate_frame, msg.vx, msg.vy, self.headings.yaw(commanded, seq)),
             angular_radps=-msg.yaw_rate,
             action=int(action),
         )
@@ -354,6 +425,7 @@ class MavlinkMapper:
     def sensor_frame(self, system_id: int, frame: CollectedFrame) -> SensorFrame:
         """The SensorFrame of one complete set of parts (pose (0, 0, 0) when the marker sent none)."""
         marker = frame.marker
+        pose_valid = bool(marker.flags & FLAG_POSE_VALID)
         nothing_cm = self._max_cm + 1
         # a part's own max_distance says what "nothing seen" is; ours is max + 1
         distances_cm = [m.current_distance if m.current_distance <= m.max_distance else nothing_cm
@@ -362,15 +434,18 @@ class MavlinkMapper:
             pose = (frame.position.x, -frame.position.y, -frame.attitude.yaw)
         else:
             pose = (0.0, 0.0, 0.0)
-        return SensorFrame(
+        record = SensorFrame(
             robot_id=system_id,
             seq=marker.seq,
             time_s=marker.time_boot_ms / 1000.0,
             readings_m=self._readings_m(distances_cm),
             pose=pose,
-            pose_valid=bool(marker.flags & FLAG_POSE_VALID),
+            pose_valid=pose_valid,
             status=self._status(marker.status),
         )
+        if pose_valid:
+            self.headings.note(system_id, record.seq, record.pose[2])
+        return record
 
     # ---- units -----------------------------------------------------------------------------
     def _time_ms(self, time_s: float) -> int:

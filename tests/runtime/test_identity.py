@@ -43,16 +43,22 @@ def test_mavlink_carries_the_instance_and_a_ground_station_reads_a_standard_hear
 
 
 def test_mavlink_heartbeat_without_an_instance_is_the_standard_bytes():
+    """A firmware heartbeat with seq 0 and no instance is byte for byte what any rover autopilot sends."""
     codec = MavlinkCodec("firmware", ROBOT)
-    ours = codec.encode(Heartbeat(ROBOT, 5, Role.FIRMWARE, RobotStatus.OK))
+    ours = codec.encode(Heartbeat(ROBOT, 0, Role.FIRMWARE, RobotStatus.OK))
     packer = dialect.MAVLink(None, srcSystem=ROBOT, srcComponent=codec.component_id)
     packer.seq = 1  # the codec's next frame; its first went out above
     standard = dialect.MAVLink_heartbeat_message(
         type=dialect.MAV_TYPE_GROUND_ROVER, autopilot=dialect.MAV_AUTOPILOT_GENERIC,
-        base_mode=dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode=5,
+        base_mode=(dialect.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | dialect.MAV_MODE_FLAG_GUIDED_ENABLED
+                   | dialect.MAV_MODE_FLAG_SAFETY_ARMED), custom_mode=15,
         system_status=dialect.MAV_STATE_ACTIVE, mavlink_version=3).pack(packer)
-    assert codec.encode(Heartbeat(ROBOT, 5, Role.FIRMWARE, RobotStatus.OK)) == standard
+    assert codec.encode(Heartbeat(ROBOT, 0, Role.FIRMWARE, RobotStatus.OK)) == standard
     assert len(ours) == len(standard) and ours[1] == 9  # nine payload bytes, as ever
+    counted = codec.encode(Heartbeat(ROBOT, 5, Role.FIRMWARE, RobotStatus.OK))
+    msg = dialect.MAVLink(None).parse_char(bytearray(counted))  # what a ground station reads: the mode, no count
+    assert (msg.custom_mode, counted[1]) == (15, 14)  # the seq after the instance (trailing zero bytes dropped)
+    assert MavlinkCodec("runtime", ROBOT).decode(counted) == Heartbeat(ROBOT, 5, Role.FIRMWARE, RobotStatus.OK)
 
 
 def test_mavlink_signed_heartbeat_with_instance_verifies_and_an_edited_instance_does_not():

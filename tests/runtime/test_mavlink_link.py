@@ -105,10 +105,12 @@ def test_pose_goes_out_in_ned_and_yaw_clockwise() -> None:
     assert marker.get_type().startswith("UNKNOWN_44100"), "the end marker is the dialect's SWARM_SENSOR_FRAME"
 
 
-def test_wheel_command_is_a_body_frd_velocity_target_with_clockwise_yaw_rate() -> None:
+@pytest.mark.parametrize("frame, number", [(None, common.MAV_FRAME_BODY_NED), ("body_ned", 8), ("body_frd", 12)])
+def test_wheel_command_is_a_body_velocity_target_with_clockwise_yaw_rate(frame, number) -> None:
+    """BODY_NED by default: the body frame ArduPilot Rover (1, 7, 8, 9) and PX4 (1, 8) both accept."""
     cmd = WheelCommand(ROBOT, seq=70_001, linear_mps=0.04, angular_radps=1.0, action=3)  # rotate ccw
-    msg = frame_of(MavlinkCodec("runtime", ROBOT).encode(cmd), "SET_POSITION_TARGET_LOCAL_NED")
-    assert msg.coordinate_frame == common.MAV_FRAME_BODY_FRD == 12
+    msg = frame_of(MavlinkCodec("runtime", ROBOT, velocity_frame=frame).encode(cmd), "SET_POSITION_TARGET_LOCAL_NED")
+    assert msg.coordinate_frame == number
     assert msg.type_mask == WHEEL_COMMAND_TYPE_MASK == 0x5C7  # position, acceleration, yaw ignored
     assert (msg.target_system, msg.target_component) == (ROBOT, COMPONENT_FIRMWARE)
     assert msg.vx == f32(0.04) and msg.vy == 0.0 and msg.yaw_rate == -1.0
@@ -116,14 +118,63 @@ def test_wheel_command_is_a_body_frd_velocity_target_with_clockwise_yaw_rate() -
 
 
 def test_heartbeat_maps_role_status_and_seq() -> None:
+    """The firmware's is a vehicle heartbeat (fixed mode, no counter); runtime and bridge carry the seq."""
     hb = Heartbeat(ROBOT, 77, Role.FIRMWARE, RobotStatus.FAULT)
     firmware = frame_of(MavlinkCodec("firmware", ROBOT).encode(hb), "HEARTBEAT")
     assert (firmware.type, firmware.autopilot) == (common.MAV_TYPE_GROUND_ROVER, common.MAV_AUTOPILOT_GENERIC)
-    assert (firmware.system_status, firmware.custom_mode) == (common.MAV_STATE_EMERGENCY, 77)
+    assert (firmware.system_status, firmware.custom_mode) == (common.MAV_STATE_EMERGENCY, 15)  # Rover's GUIDED
+    assert firmware.base_mode == common.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | common.MAV_MODE_FLAG_GUIDED_ENABLED
     assert firmware.get_srcSystem() == ROBOT and firmware.get_srcComponent() == COMPONENT_FIRMWARE
+    driving = frame_of(MavlinkCodec("firmware", ROBOT).encode(Heartbeat(ROBOT, 78, Role.FIRMWARE)), "HEARTBEAT")
+    assert driving.custom_mode == 15 and driving.base_mode & common.MAV_MODE_FLAG_SAFETY_ARMED  # armed while OK
+    assert driving.system_status == common.MAV_STATE_ACTIVE
+    assert MavlinkCodec("runtime", ROBOT).decode(MavlinkCodec("firmware", ROBOT).encode(hb)) == hb  # seq after the fields
     runtime = frame_of(MavlinkCodec("runtime", ROBOT).encode(Heartbeat(ROBOT, 1, Role.RUNTIME)), "HEARTBEAT")
     assert (runtime.type, runtime.autopilot) == (common.MAV_TYPE_ONBOARD_CONTROLLER, common.MAV_AUTOPILOT_INVALID)
     assert runtime.system_status == common.MAV_STATE_ACTIVE and runtime.get_srcComponent() == COMPONENT_RUNTIME
+    assert runtime.custom_mode == 1
+    marker = frame_of(MavlinkCodec("bridge").encode(Heartbeat(ROBOT, 41, Role.BRIDGE)), "HEARTBEAT")
+    assert (marker.type, marker.custom_mode, marker.get_srcComponent()) == (common.MAV_TYPE_GCS, 41, 240)
+
+
+def test_a_bridge_speaks_for_the_firmware_it_plays_as_the_firmware_component() -> None:
+    """SensorFrames and firmware heartbeats from a bridge link: component 1; its relays and markers: 240."""
+    bridge = MavlinkCodec("bridge", ROBOT)
+
+    def components(datagram: bytes) -> list[int]:
+        return [frame[6] for frame in split_mavlink_frames(datagram)]  # the header's component id
+
+    assert components(bridge.encode(SENSOR)) == [COMPONENT_FIRMWARE] * 11
+    assert components(bridge.encode(Heartbeat(ROBOT, 3, Role.FIRMWARE))) == [COMPONENT_FIRMWARE]
+    state = NeighbourState(4, 2, 0.4, (0.1, 0.2, 0.3), (INF,) * 8)
+    assert components(bridge.encode(state)) == [240]
+    assert components(bridge.encode(Heartbeat(ROBOT, 3, Role.BRIDGE))) == [240]
+    runtime = MavlinkCodec("runtime", ROBOT)
+    items = runtime.feed(bridge.encode(SENSOR) + bridge.encode(Heartbeat(ROBOT, 4, Role.BRIDGE)))
+    assert items == [runtime.quantise(SENSOR), Heartbeat(ROBOT, 4, Role.BRIDGE)]  # no sequence gap either
+
+
+def test_the_protocol_identity_constants_are_common_xmls() -> None:
+    from runtime import protocol
+
+    assert (protocol.MAVLINK_COMPONENT_FIRMWARE, protocol.MAVLINK_COMPONENT_RUNTIME) == (
+        common.MAV_COMP_ID_AUTOPILOT1, common.MAV_COMP_ID_ONBOARD_COMPUTER)
+    assert (protocol.MAVLINK_COMPONENT_NEIGHBOUR, protocol.MAVLINK_COMPONENT_BRIDGE, protocol.MAVLINK_COMPONENT_TESTER) == (
+        common.MAV_COMP_ID_ONBOARD_COMPUTER2, common.MAV_COMP_ID_UDP_BRIDGE, common.MAV_COMP_ID_MISSIONPLANNER)
+    assert (protocol.MAVLINK_FIRMWARE_TYPE, protocol.MAVLINK_RUNTIME_TYPE, protocol.MAVLINK_BRIDGE_TYPE) == (
+        common.MAV_TYPE_GROUND_ROVER, common.MAV_TYPE_ONBOARD_CONTROLLER, common.MAV_TYPE_GCS)
+    assert (protocol.MAVLINK_FIRMWARE_AUTOPILOT, protocol.MAVLINK_NOT_AN_AUTOPILOT) == (
+        common.MAV_AUTOPILOT_GENERIC, common.MAV_AUTOPILOT_INVALID)
+    assert protocol.MAVLINK_FIRMWARE_BASE_MODE == common.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | common.MAV_MODE_FLAG_GUIDED_ENABLED
+    assert protocol.MAVLINK_FIRMWARE_ARMED_FLAG == common.MAV_MODE_FLAG_SAFETY_ARMED
+    from pymavlink import mavutil
+
+    assert mavutil.mode_mapping_bynumber(common.MAV_TYPE_GROUND_ROVER)[protocol.MAVLINK_FIRMWARE_CUSTOM_MODE] == "GUIDED"
+    assert protocol.MAVLINK_VELOCITY_FRAMES == {
+        "body_ned": common.MAV_FRAME_BODY_NED, "body_frd": common.MAV_FRAME_BODY_FRD, "local_ned": common.MAV_FRAME_LOCAL_NED}
+    assert protocol.MAVLINK_BODY_VELOCITY_FRAMES == (
+        common.MAV_FRAME_BODY_NED, common.MAV_FRAME_BODY_OFFSET_NED, common.MAV_FRAME_BODY_FRD)
+    assert protocol.MAVLINK_WORLD_VELOCITY_FRAMES == (common.MAV_FRAME_LOCAL_NED, common.MAV_FRAME_LOCAL_OFFSET_NED)
 
 
 def test_decoded_signs_follow_the_contract_frame() -> None:
