@@ -100,6 +100,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
                    help="lockstep: act without the marker S seconds after the SensorFrame (default 1.0)")
     p.add_argument("--log", type=Path, metavar="FILE", help="append a JSON line per tick (inputs, action, latency, link stats)")
+    p.add_argument("--record", type=Path, metavar="FILE",
+                   help="record every record received and sent, for swarm-replay and the standard tools: "
+                        "FILE.tlog (MAVLink), .asc, .blf, .log or .csv (CAN, python-can); docs/record_replay.md")
     p.add_argument("--max-ticks", type=int, metavar="K", help="stop (sending stop) after K policy steps")
     p.add_argument("--guard", default="on", metavar="on|off",
                    help="safety guard: stop when no neighbour is heard within 1.5 m for 3 ticks or an obstacle "
@@ -155,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
     log_file: TextIO | None = None
     try:
         firmware_address, neighbour_address = _resolve_links(args)
+        if args.record is not None:
+            from runtime.recording import check_recording_path
+
+            check_recording_path(args.record)  # before any port is bound
         config = RuntimeConfig(robot_id=args.robot_id, lockstep=args.lockstep,
                                lockstep_timeout_s=args.lockstep_timeout, max_ticks=args.max_ticks,
                                guard=parse_guard(args.guard))
@@ -169,6 +176,11 @@ def main(argv: list[str] | None = None) -> int:
         # after opening: a link that cannot be opened is the more concrete problem; nothing was sent yet
         require_signing([firmware_address, neighbour_address], signed=key is not None, insecure=args.insecure,
                         key_option="--signing-key")
+        if args.record is not None:
+            from runtime.recording import RecordingLink, open_recorder, uses_can_fd
+
+            recorder = open_recorder(args.record, can_fd=uses_can_fd(links[0]))
+            links = [RecordingLink(link, recorder) for link in links]  # one file for both links, closed with them
         if args.log is not None:
             from runtime.files import check_output_path
 
