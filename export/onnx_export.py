@@ -267,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
 
         key = load_signing_key(None, args.signing_key)
     model = load_model(args.model)
+    from training.partial import partial_note
+
+    if (note := partial_note(model.metrics_summary, args.model)) is not None:
+        log.warning("%s; exporting it all the same", note)
     out = args.output if args.output is not None else args.model.with_suffix(".onnx")
     if args.check:
         if not out.exists():
@@ -280,6 +284,9 @@ def main(argv: list[str] | None = None) -> int:
     seal = read_seal(data)
     sealed = "sealed" if seal is not None and seal.digest == seal.covered_sha256 else "NOT sealed"
     print(f"sha256 {file_sha256(data)}  {out}  ({sealed}; swarm-runtime --model-sha256 takes this digest)")
+    # the rollouts run the network on a few windows at a time: more threads only wait for each other
+    # (26 ms a step instead of 0.6 ms with two threads on a busy 2-core machine), as in swarm-eval
+    torch.set_num_threads(1)
     rollout = max(1, int(args.windows * 2 / 3))
     report = check_parity(model, out, rollout=rollout, random=max(1, args.windows - rollout))
     print(report.text())

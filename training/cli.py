@@ -44,6 +44,7 @@ def train_main(argv: list[str] | None = None) -> int:
     if args.workers is not None and args.workers > (os.cpu_count() or 1):
         log.warning("--workers %d is more than this machine's %d cores: the actors and the learner will share them",
                     args.workers, os.cpu_count() or 1)
+    trainer = None
     try:
         from training.config import load_config_file, load_preset
         from training.runner import Trainer
@@ -71,17 +72,37 @@ def train_main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         return fail("swarm-train", str(exc))
     except KeyboardInterrupt:
-        print("swarm-train: interrupted; continue with --resume", file=sys.stderr)
+        print(f"swarm-train: interrupted;{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
         return EXIT_INTERRUPTED
     if model is None:
         again = "" if args.workers is None else f" --workers {args.workers}"
         if args.ray is not None:
             again += " --ray" if args.ray is True else f" --ray {args.ray}"
-        print(f"stopped after --max-episodes; continue with: swarm-train --out {args.out} --task {config.task} --resume{again}")
+        print(f"stopped after --max-episodes;{_partial_model_note(trainer, write=False)} "
+              f"continue with: swarm-train --out {args.out} --task {config.task} --resume{again}")
         return 0
     summary = trainer.metrics[-1]
     print(f"model: {model}  ({len(trainer.metrics)} episodes, {summary.wall_s:.0f} s)")
     return 0
+
+
+def _partial_model_note(trainer, *, write: bool = True) -> str:
+    """' partial model: PATH (k of N episodes);' for the stop message ('' when there is none).
+
+    ``write``: save the newest weights as the partial model.pt first (an interrupt: the last
+    checkpoint's partial model may be episodes behind, or missing before the first checkpoint).
+    """
+    if trainer is None:
+        return ""
+    path = trainer.out_dir / "model.pt"
+    if write and len(trainer.metrics):
+        try:
+            path = trainer.save_model(partial=True)
+        except (OSError, RuntimeError) as exc:  # the interrupt must still end the run cleanly
+            log.warning("could not write the partial model %s: %s", path, exc)
+    if not path.exists():
+        return ""
+    return f" partial model: {path} ({len(trainer.metrics)} of {trainer.episodes_planned} episodes);"
 
 
 EVAL_EPILOG = """\
@@ -91,10 +112,20 @@ examples:
   swarm-eval --model rule:aggregation --seeds 1-5                  # a rule baseline on its own
   swarm-eval --model models/chain.pt --guard both --json chain.json --figure chain.png
 
-columns: mean/median/worst final D_T/n over every seed's tests; sd of the per-seed means; settled =
-no robot moved more than 1 cm over 10 ticks; coll = contact onsets (all seeds); worse = tests that
-ended above their start; run = runaway robots (ended > 2 m from every other robot).
+columns: faults = fault profile; guard = safety guard off/on; n = robots; tests = tests of the cell
+(every seed); init = mean D_T/n at the start; mean/median/worst = final D_T/n over every seed's tests;
+sd = sd of the per-seed means; settled = share of tests that settled before the step limit;
+coll = collision onsets (all seeds); worse = tests that ended above their start; run = runaway robots
+(ended > 2 m from every other robot); rule ... = the same figures of the task's rule policy;
+paper = the thesis' final D_T/n and collisions (Tables 6.6-6.9); <=paper, <=rule = mean at or below it.
 """
+
+
+def _eval_epilog() -> str:
+    """The examples and columns, then the terms every episode table uses (D_T/n, settled, collision onset)."""
+    from sim_bridge.world.glossary import EPISODE_TERMS, help_section
+
+    return EVAL_EPILOG + "\n" + help_section("terms", EPISODE_TERMS)
 
 
 @command("swarm-eval")
@@ -104,7 +135,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         prog,
         "Evaluate a policy on the thesis protocol (random starts, greedy actions, until settled) "
         "over seeds, fault profiles and sizes, beside the rule baseline and the paper.",
-        epilog=EVAL_EPILOG, quiet_help="warnings and errors only, no progress bar",
+        epilog=_eval_epilog(), quiet_help="warnings and errors only, no progress bar",
     )
     parser.add_argument("--model", required=True,
                         help="model.pt (swarm-train), model.onnx (swarm-export) or a rule: rule:dispersion, rule:chain, ...")
@@ -146,6 +177,11 @@ def eval_main(argv: list[str] | None = None) -> int:
         if not faults:
             return fail(prog, "--faults names no profile; give e.g. none or none,mild,harsh")
         policy, model_info = load_policy(args.model, args.task)
+        from training.partial import partial_note, training_summary_of
+
+        if (note := partial_note(training_summary_of(policy), args.model)) is not None:
+            log.warning("%s", note)
+            model_info["partial"] = True
         task = args.task or model_info["task"]
         specs = {"policy": str(args.model)}
         models = {"policy": model_info}

@@ -22,7 +22,12 @@ Output folder (``--out``): ``metrics.csv`` (one row per episode), ``checkpoint.p
 episodes done, then the checkpoint that names it, then older replay files are removed; a crash in
 between leaves the previous pair valid), ``model.pt`` (the deliverable: target weights, config,
 contract, metrics summary; ``torch.load(weights_only=True)``), ``training.png`` (thesis Figure 6.3
-style).
+style).  Until the last episode, every checkpoint also writes a *partial* ``model.pt`` (the target
+weights of that checkpoint, ``partial: True`` and ``episodes_done``), so a run stopped by
+``--max-episodes``, Ctrl-C or kill -9 still leaves a model that ``swarm-eval`` and ``swarm-export``
+take (on Ctrl-C ``swarm-train`` writes the newest weights there too); the finished run replaces it
+with the complete one (``partial: False``).  Writing it draws no random number, so a seeded run
+stays bit-reproducible.
 
 Resume: ``Trainer(..., resume=True)`` restores learner, replay, generators and metrics
 from the last checkpoint and continues with the next episode, so a killed run loses at
@@ -310,9 +315,10 @@ class Trainer:
                 f"{out} already holds a training run ({', '.join(markers)}); use --resume to continue it "
                 "or --force to overwrite it"
             )
-        if not out.parent.exists():
-            raise ConfigError(f"cannot create {out}: folder {out.parent} does not exist")
-        out.mkdir(exist_ok=True)
+        try:  # runs/chain in a fresh checkout: runs/ is made too
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot create {out}: {exc.strerror or exc}") from None
         for name in ("checkpoint.pt", "model.pt", "metrics.csv", "training.png"):
             (out / name).unlink(missing_ok=True)
         for old in out.glob("replay-*.npz"):
@@ -358,6 +364,8 @@ class Trainer:
         for old in self.out_dir.glob("replay-*.npz"):
             if old.name != replay_name:
                 old.unlink(missing_ok=True)
+        if not self.finished:  # the finished run writes the complete model.pt next
+            self.save_model(partial=True)
 
     def _load_checkpoint(self) -> None:
         state = _load_torch(self.out_dir / "checkpoint.pt")
@@ -371,8 +379,23 @@ class Trainer:
             self._wall_offset_s = self.metrics[-1].wall_s
         log.info("resumed %s at stage %d episode %d", self.out_dir, self.next_stage + 1, self.next_episode + 1)
 
-    def save_model(self) -> Path:
-        """model.pt: the deployable target network plus everything needed to trust it."""
+    @property
+    def finished(self) -> bool:
+        """Every stage has played all its episodes."""
+        return self.next_stage >= len(self.config.stages)
+
+    @property
+    def episodes_planned(self) -> int:
+        return sum(stage.episodes for stage in self.config.stages)
+
+    def save_model(self, *, partial: bool = False) -> Path:
+        """model.pt: the deployable target network plus everything needed to trust it.
+
+        ``partial``: the run has not played every episode yet (``--max-episodes``, a checkpoint, an
+        interrupt); the file says so (``partial``, ``episodes_done`` of ``episodes_planned``) and is
+        otherwise the same model, which every reader of model.pt accepts.
+        """
+        summary = {**summarise(self.metrics), "partial": partial, "episodes_planned": self.episodes_planned}
         state = {
             "format": MODEL_FORMAT,
             "kind": "swarm-model",
@@ -384,13 +407,17 @@ class Trainer:
             "contract_fingerprint": self.contract.fingerprint(),
             "contract_json": self.contract.to_json(),
             "weights": {k: v.clone() for k, v in self.algo.target.state_dict().items()},
-            "metrics_summary_json": json.dumps(summarise(self.metrics)),
+            "metrics_summary_json": json.dumps(summary),
             "commit": self.commit,
+            "partial": partial,
+            "episodes_done": len(self.metrics),
+            "episodes_planned": self.episodes_planned,
         }
         path = self.out_dir / "model.pt"
         with atomic_output(path) as tmp:
             torch.save(state, tmp)
-        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics, self.metrics_type))
+        if not partial:  # a partial model comes with a checkpoint, which wrote metrics.csv
+            atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics, self.metrics_type))
         return path
 
     def _write_plot(self) -> None:

@@ -70,13 +70,20 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="wait this long before tick 0 for every robot to be heard (swarm-sim 60, swarm-sil 120)")
 
 
+def _glossary(prog: str) -> str:
+    """The terms and figures of swarm-sim's tick lines or swarm-sil's report, for --help."""
+    from sim_bridge.sil.glossary import sil_epilog, sim_epilog
+
+    return sim_epilog() if prog == "sim" else sil_epilog()
+
+
 # ---- swarm-sim ---------------------------------------------------------------------------------
 def _sim_parser() -> argparse.ArgumentParser:
     p = command_parser(
         "swarm-sim",
         "Run the twin and the firmware side of every robot's link (the SIL bridge); "
         "start one swarm-runtime per robot against it (or use swarm-sil, which does both).",
-        quiet_help="warnings and errors only, no line per tick",
+        quiet_help="warnings and errors only, no line per tick", epilog=_glossary("sim"),
     )
     _common(p)
     mode = p.add_mutually_exclusive_group()
@@ -198,7 +205,7 @@ def _sil_parser() -> argparse.ArgumentParser:
         "swarm-sil",
         "Software in the loop: the bridge and one swarm-runtime process per robot on this "
         "machine, real sockets; prints the episode's figures and writes the trajectory figure.",
-        quiet_help="warnings and errors only (the default here; -v shows progress)",
+        quiet_help="warnings and errors only (the default here; -v shows progress)", epilog=_glossary("sil"),
     )
     _episode_options(p, required=False)
     p.add_argument("--model", default=None, metavar="FILE.onnx|rule:TASK",

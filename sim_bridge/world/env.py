@@ -15,7 +15,11 @@ which (``"completed"``, ``"diverged"``, ``"collision"``, ``"step_limit"`` or ``N
 Per-agent rewards are not computed here (training does it with
 :func:`sim_bridge.world.rewards.thesis_reward`); ``info`` carries everything they need:
 ``discrepancy`` D_i(t), ``discrepancy_prev`` D_i(t-1), ``discrepancy_only_moved``
-D_i(t-1, t), ``moved`` (commanded a motion), ``collided``.
+D_i(t-1, t), ``moved`` (commanded a motion), ``collided``.  For reinforcement learning with
+a library, use :mod:`sim_bridge.world.pettingzoo_env`: the same world as a PettingZoo
+``ParallelEnv`` whose ``step`` returns the Gymnasium-style
+``(observations, rewards, terminations, truncations, infos)`` per agent, rewards being the
+thesis reward with the task's constants.
 
 Observation pipeline, per tick, exactly what firmware and the radio would give a
 robot: ray distances from the twin -> sensor faults -> the contract's 1 cm grid
@@ -182,6 +186,10 @@ class SwarmEnv:
         return obs, info
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, bool, bool, dict]:
+        """One tick with ``actions`` int [n] (contract action indices): ``(obs, terminated, truncated, info)``.
+
+        No reward (see the module docstring: ``thesis_reward`` of ``info``, or the PettingZoo adapter).
+        """
         if self._needs_reset:
             raise ConfigError("call reset() before step()")
         if self._ended:

@@ -29,12 +29,14 @@ import operator
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pybullet
 
 from runtime.errors import SimulationError
+from sim_bridge.world.quiet_pybullet import import_pybullet
 
 if TYPE_CHECKING:  # twin.py imports this module
     from sim_bridge.world.twin import TwinConfig
+
+pybullet = import_pybullet()  # without the "pybullet build time" line every command would print
 
 __all__ = ["TwinScene"]
 
