@@ -151,7 +151,7 @@ def test_headless_chromium_draws_every_robot_of_a_lockstep_run(tmp_path, capsys)
     assert picture.returncode == 0 and shot.stat().st_size > 5000, picture.stderr[-2000:]
     # robots are drawn as near-black discs: a page that drew none has (almost) no such pixels
     pixels = np.asarray(Image.open(shot).convert("L"))
-    top_view = pixels[40:560, 10:575]
+    top_view = pixels[40:560, 10:535]  # the top-view canvas (520 x 520 below the heading)
     assert (top_view < 40).sum() > n * 200, "the screenshot's top view shows no robots"
 
 
