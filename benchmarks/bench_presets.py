@@ -61,6 +61,15 @@ def _spread(values: list[float]) -> str:
     return f"{mean:.3g} +- {sd:.2g}"
 
 
+def _runaway_robots(run: RunResult) -> int:
+    """Robots that drove away in the run's evaluation (one such robot dominates a mean D_T/n)."""
+    try:
+        cells = json.loads((Path(run.folder) / "eval.json").read_text())["cells"]
+    except (OSError, ValueError, KeyError):
+        return 0
+    return sum(int(c.get("runaway_robots", 0)) for c in cells)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", default="dispersion,chain,square_lattice,aggregation")
@@ -87,14 +96,16 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\npreset {args.preset}, training seeds {list(seeds)}, evaluation seeds {list(evaluation.seeds)} "
           f"(faults {', '.join(evaluation.faults)}, the thesis' sizes); {os.cpu_count()} cores; "
           f"this invocation {time.monotonic() - started:.0f} s")
-    print("| task | runner | runs done | train wall s (each) | mean final D_T/n over seeds |")
-    print("|---|---|---|---|---|")
+    print("| task | runner | runs done | train wall s (each) | mean final D_T/n over seeds | each run's | runaway robots (each run) |")
+    print("|---|---|---|---|---|---|---|")
     for (task, mode), runs in results.items():
         done = [r for r in runs if r.status == "done"]
         walls = ", ".join(f"{r.train_wall_s:.0f}" for r in done)
         runner = "1 process" if mode == "single" else f"--workers {args.workers}"
         scores = [r.score for r in done if r.score is not None]
-        print(f"| {task} | {runner} | {len(done)}/{len(runs)} | {walls} | {_spread(scores)} |")
+        each = ", ".join(f"{v:.3g}" for v in scores)
+        runaways = ", ".join(str(_runaway_robots(r)) for r in done)
+        print(f"| {task} | {runner} | {len(done)}/{len(runs)} | {walls} | {_spread(scores)} | {each} | {runaways} |")
     return 0 if all(r.status == "done" for runs in results.values() for r in runs) else 1
 
 
