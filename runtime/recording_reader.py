@@ -121,11 +121,13 @@ def _read_tlog(path: Path, contract: Contract) -> tuple[list[RecordedEntry], int
             if pos == 0:
                 raise RecordingError(f"{path}: not a MAVLink telemetry log (.tlog: an 8-byte time, then a MAVLink "
                                      "frame, repeated); no MAVLink frame after the first 8 bytes")
-            rest = len(data) - pos
-            log.warning("%s: %d byte(s) after offset %d are no telemetry log entry; read up to there", path, rest, pos)
+            if entries:
+                log.warning("%s: %d byte(s) after offset %d are no telemetry log entry; read up to there",
+                            path, len(data) - pos, pos)
             break
         if start + length > len(data):
-            log.warning("%s: the last entry is cut short (the recorder was stopped while writing); left out", path)
+            if entries:
+                log.warning("%s: the last entry is cut short (the recorder was stopped while writing); left out", path)
             break
         time_s = int.from_bytes(data[pos:start], "big") / 1e6
         for item in decoder.feed(data[start:start + length]):
