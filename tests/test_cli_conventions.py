@@ -11,6 +11,7 @@ import pytest
 from export.onnx_export import main as export_main
 from runtime.cli import main as runtime_main
 from runtime.cli_args import EXIT_INTERNAL, EXIT_REFUSED, command, package_version
+from runtime.replay_cli import main as replay_main
 from sim_bridge.sil.cli import sil_main, sim_main
 from training.cli import eval_main, train_main
 
@@ -21,6 +22,7 @@ COMMANDS = {
     "swarm-runtime": runtime_main,
     "swarm-sim": sim_main,
     "swarm-sil": sil_main,
+    "swarm-replay": replay_main,
 }
 
 

@@ -106,6 +106,12 @@ class Bridge:
         return self
 
     def _open_robot_link(self, robot_id: int) -> Link:
+        from runtime.recording import record_link
+
+        # with --record, each robot's link writes its own file (record_link leaves it as is without)
+        return record_link(self._open_plain_robot_link(robot_id), self.config.record, robot_id=robot_id)
+
+    def _open_plain_robot_link(self, robot_id: int) -> Link:
         address = self.plan.bridge_address(robot_id)
 
         def from_robot(record: Record) -> bool:  # drops our own CAN relays heard back

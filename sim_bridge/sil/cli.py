@@ -56,6 +56,9 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
     p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
     p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
+    p.add_argument("--record", type=Path, metavar="FILE",
+                   help="record every robot's firmware link for swarm-replay, one file per robot: FILE's name with "
+                        ".robotN before its suffix (.tlog MAVLink; .asc, .blf, .log, .csv CAN); docs/record_replay.md")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -120,6 +123,10 @@ def sim_main(argv: list[str] | None = None) -> int:
     live_url = None
     try:
         check_output_path(args.json)
+        if args.record is not None:
+            from runtime.recording import check_recording_path
+
+            check_recording_path(args.record)
         check_view_options(live_view=args.live_view, mcap=args.mcap)
         key = load_signing_key(None, args.signing_key_file) if args.signing_key_file is not None else None
         config = BridgeConfig(
@@ -127,7 +134,7 @@ def sim_main(argv: list[str] | None = None) -> int:
             lockstep=args.lockstep, faults=args.faults, seed=args.seed, max_steps=args.steps,
             stop_when_settled=not args.no_settle_stop, answer_timeout_s=args.answer_timeout_s,
             join_timeout_s=60.0 if args.join_timeout_s is None else args.join_timeout_s,
-            signing_key=key, cut_links=tuple(args.cut_link), relay=not args.no_relay,
+            signing_key=key, cut_links=tuple(args.cut_link), relay=not args.no_relay, record=args.record,
         )
         require_signing([config.plan.bridge_address(k) for k in range(1, config.n_robots + 1)], signed=key is not None,
                         insecure=args.insecure, key_option="--signing-key-file")
@@ -253,6 +260,7 @@ def sil_main(argv: list[str] | None = None) -> int:
             seed=args.seed, lockstep=args.lockstep, model=args.model, port_base=args.port_base,
             signing_key_file=args.signing_key_file, kill=tuple(args.kill), restart=tuple(args.restart),
             cut_links=tuple(args.cut_link), stop_when_settled=not args.no_settle_stop, timeout_s=args.timeout_s,
+            record=args.record,
             work_dir=args.logs, keep_logs=args.logs is not None, neighbour_link=args.neighbour_link,
             guard=args.guard == "on", live_view=live_view, mcap=args.mcap,
         )
@@ -304,6 +312,10 @@ def sil_main(argv: list[str] | None = None) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     print(format_report(report), flush=True)
+    if args.record is not None:
+        from runtime.recording import robot_recording_path
+
+        print(f"  recordings: {robot_recording_path(args.record, 1)} .. robot{config.n_robots}")
     if args.json is not None:
         print(f"  report: {args.json}")
     if args.mcap is not None:

@@ -8,6 +8,7 @@ to both sides of every robot's link.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from runtime.errors import ConfigError
@@ -99,7 +100,9 @@ class BridgeConfig:
     the swarm settles (the evaluation protocol) instead of always running ``max_steps``.
     ``relay``: the bridge is the radio (default).  False: runtimes share a neighbour link of
     their own (hardware style), the bridge relays nothing; real time only, and the fault
-    profile's message faults cannot apply.
+    profile's message faults cannot apply.  ``record``: record every robot's link, one file
+    per robot (:func:`runtime.recording.robot_recording_path`: ``sil.tlog`` ->
+    ``sil.robot1.tlog``, ...), for ``swarm-replay``.
     """
 
     task: str
@@ -120,6 +123,7 @@ class BridgeConfig:
     cut_links: tuple[tuple[int, int], ...] = ()
     heartbeat_period_s: float = HEARTBEAT_PERIOD_S
     relay: bool = True
+    record: Path | None = None
 
     def __post_init__(self) -> None:
         top = min(MAX_ROBOTS, MAX_ROBOT_ID)

@@ -114,6 +114,7 @@ class SilConfig:
     neighbour_link: str | None = None
     runtime_log: bool = True
     guard: bool = True  # the runtimes' safety guard (swarm-runtime --guard)
+    record: Path | None = None  # the bridge records each robot's link (runtime.recording; one file per robot)
     live_view: str | None = None  # the bridge serves its live top view at HOST:PORT (sim_bridge.sil.live_view)
     mcap: Path | None = None  # the bridge records the run as MCAP (sim_bridge.sil.mcap_log)
 
@@ -173,6 +174,10 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
     if policy.task and policy.task != config.task:
         log.warning("model %s was exported for task %r; running it on %r", model, policy.task, config.task)
     _probe_links(plan, n)
+    if config.record is not None:
+        from runtime.recording import check_recording_path
+
+        check_recording_path(config.record)
     if config.neighbour_link is not None:
         try:
             open_link(config.neighbour_link, robot_id=1, role="neighbour").close()
@@ -329,6 +334,8 @@ class SilRun:
             argv.append("--no-settle-stop")
         if cfg.neighbour_link is not None:
             argv.append("--no-relay")
+        if cfg.record is not None:
+            argv += ["--record", str(Path(cfg.record).resolve())]
         for robot_id, tick in cfg.cut_links:
             argv += ["--cut-link", f"{robot_id}@{tick}"]
         argv += bridge_view_argv(cfg.live_view, cfg.mcap)
