@@ -30,11 +30,14 @@ from pathlib import Path
 
 from training.sweep import EvaluationPlan, RunResult, _int_list, read_status, run_one
 
-MODES = ("single", "workers")
+#: single: one process; workers: --workers N (Ape-X initial priorities from the actors);
+#: workers-pmax: --workers N with new transitions at p_MAX, as the single-process runner stores them
+MODES = ("single", "workers", "workers-pmax")
 
 
 def _run(task: str, preset: str, seed: int, mode: str, workers: int, out: Path, evaluation: EvaluationPlan) -> RunResult:
-    folder = out / task / preset / (mode if mode == "single" else f"workers-{workers}") / f"seed-{seed}"
+    kind = {"single": "single", "workers": f"workers-{workers}", "workers-pmax": f"workers-{workers}-pmax"}[mode]
+    folder = out / task / preset / kind / f"seed-{seed}"
     previous = read_status(folder)
     wanted = json.loads(json.dumps(asdict(evaluation)))
     if previous is not None and previous.status == "done" and previous.evaluation == wanted:
@@ -44,7 +47,7 @@ def _run(task: str, preset: str, seed: int, mode: str, workers: int, out: Path, 
     print(f"-- {task} {preset} seed {seed} {mode}{'' if mode == 'single' else f' x{workers}'}"
           f"{' (resumed)' if resumed else ''}: load {load_before:.2f} ...", flush=True)
     result = RunResult(**run_one(task, preset, seed, str(folder), asdict(evaluation),
-                                 workers=0 if mode == "single" else workers))
+                                 workers=0 if mode == "single" else workers, actor_priorities=mode == "workers"))
     note = {"load_before": load_before, "load_after": os.getloadavg()[0], "resumed": resumed}
     (folder / "bench.json").write_text(json.dumps(note))
     print(f"   {result.status}: train {result.train_wall_s:.0f} s, eval {result.eval_wall_s:.0f} s, "
@@ -76,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default="fast")
     parser.add_argument("--seeds", default="0-2", help="training seeds, e.g. 0-2")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--modes", default="single,workers", help="single, workers or both")
+    parser.add_argument("--modes", default="single,workers", help=f"comma-separated, of {', '.join(MODES)}")
     parser.add_argument("--out", type=Path, default=Path("runs/bench-presets"))
     args = parser.parse_args(argv)
     tasks = [t for t in args.tasks.split(",") if t]
@@ -101,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     for (task, mode), runs in results.items():
         done = [r for r in runs if r.status == "done"]
         walls = ", ".join(f"{r.train_wall_s:.0f}" for r in done)
-        runner = "1 process" if mode == "single" else f"--workers {args.workers}"
+        runner = {"single": "1 process", "workers": f"--workers {args.workers}",
+                  "workers-pmax": f"--workers {args.workers}, new at p_MAX"}[mode]
         scores = [r.score for r in done if r.score is not None]
         each = ", ".join(f"{v:.3g}" for v in scores)
         runaways = ", ".join(str(_runaway_robots(r)) for r in done)

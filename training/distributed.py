@@ -81,6 +81,9 @@ class WorkerConfig:
     queue_chunks_per_worker: int = 2  # chunks an actor may have waiting for the learner
     tickets_per_worker: int = 2  # the episode an actor plays and the next one, so it never waits between them
     max_owed_updates: float | None = None  # updates owed before actors wait; None: U x chunk_env_steps x workers
+    # True: new transitions enter the replay at the actor's |TD error| + xi (Ape-X); False: at
+    # p_MAX, as the single-process runner (the thesis' Algorithm 4) stores them
+    actor_priorities: bool = True
 
     def __post_init__(self) -> None:
         if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1):
@@ -267,7 +270,8 @@ class DistributedTrainer(Trainer):
             return 0  # a ticket that was handed out again after its worker died
         if item.obs.shape[0]:
             rows = self.replay.add_batch(item.obs, item.action, item.reward, item.next_obs, item.terminated)
-            self.replay.update_priorities(rows, item.td_errors)  # Ape-X: the actor's |delta| + xi, not p_MAX
+            if self.worker_config.actor_priorities:
+                self.replay.update_priorities(rows, item.td_errors)  # Ape-X: the actor's |delta| + xi, not p_MAX
         self.env_steps_received += item.env_steps
         if len(self.replay) >= max(self.config.learner.batch_size, self.config.runner.min_replay_before_learning):
             self._ratio.credit(item.env_steps)

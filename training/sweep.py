@@ -230,12 +230,13 @@ def _ray_node_id() -> str:
 
 
 def run_one(task: str, preset: str, seed: int, folder: str, evaluation: dict[str, Any], *,
-            workers: int = 0) -> dict[str, Any]:
+            workers: int = 0, actor_priorities: bool = True) -> dict[str, Any]:
     """Train, evaluate and record one run; never raises (a failure is a ``failed`` result).
 
     Runs in a Ray worker (or in process); arguments and result are plain data so they cross
     process and machine boundaries. ``workers`` > 0 trains with that many actor processes
-    (``swarm-train --workers N``); 0 is the single-process, bit-reproducible runner.
+    (``swarm-train --workers N``; ``actor_priorities`` False stores their transitions at p_MAX);
+    0 is the single-process, bit-reproducible runner.
     """
     import platform
 
@@ -254,7 +255,8 @@ def run_one(task: str, preset: str, seed: int, folder: str, evaluation: dict[str
         if workers:
             from training.distributed import DistributedTrainer, WorkerConfig
 
-            trainer: Trainer = DistributedTrainer(config, path, workers=WorkerConfig(workers=workers),
+            trainer: Trainer = DistributedTrainer(config, path, workers=WorkerConfig(workers=workers,
+                                                                                     actor_priorities=actor_priorities),
                                                   resume=resume, force=not resume, progress=False)
         else:
             trainer = Trainer(config, path, resume=resume, force=not resume, progress=False)

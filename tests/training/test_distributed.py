@@ -288,3 +288,24 @@ def test_ray_actors_on_a_local_ray_with_two_cpus_train_a_tiny_preset(tmp_path, m
     assert len(rows) == load_preset("tiny", "dispersion").stages[0].episodes and {r["worker"] for r in rows} <= {"1", "2"}
     assert load_model(out / "model.pt").task == "dispersion"
     assert not sys.modules["ray"].is_initialized(), "the run shuts down the Ray it started"
+
+
+@pytest.mark.parametrize("actor_priorities", [True, False])
+def test_new_transitions_enter_at_the_actors_priorities_or_at_p_max(tmp_path, actor_priorities):
+    config = tiny_config("dispersion", episodes=2, steps=20)
+    trainer = DistributedTrainer(config, tmp_path / "run",
+                                 workers=WorkerConfig(workers=1, chunk_env_steps=8, actor_priorities=actor_priorities))
+    calls = []
+    real_update = trainer.replay.update_priorities
+
+    def spy(rows, td_errors):
+        calls.append(len(rows))
+        return real_update(rows, td_errors)
+
+    trainer.replay.update_priorities = spy
+    trainer.run()
+    learner_calls = trainer.algo.learner_steps  # one re-prioritisation of each sampled batch
+    if actor_priorities:
+        assert len(calls) > learner_calls  # plus one per chunk received, at the actor's |delta| + xi
+    else:
+        assert len(calls) == learner_calls  # new transitions keep p_MAX, as one process stores them
