@@ -318,6 +318,7 @@ class RobotRuntime:
         self._heartbeat_seq = 0
         self.instance = config.instance if config.instance is not None else new_instance()
         self.duplicate_of: int | None = None  # another runtime's instance heard with our robot id
+        self.firmware_shut_down = False  # the firmware said SHUTDOWN: the loop ended for that reason
         now = clock()
         links = {"firmware": firmware_link, **({"neighbour": neighbour_link} if neighbour_link is not None else {})}
         self._tick_log = _TickLog(tick_log, config.robot_id, now, self.stats, links, self.log)
@@ -365,6 +366,8 @@ class RobotRuntime:
                 self.stats.heartbeats += 1
                 if record.role is Role.BRIDGE:
                     self._trigger.on_bridge_heartbeat(record, now, from_link)
+                elif self._is_firmware_shutdown(record, from_link):
+                    self._on_firmware_shutdown(now)
                 elif is_other_instance(record, self.config.robot_id, self.instance):
                     self._on_duplicate(record, now)
             # a WheelCommand heard back (e.g. on a shared bus) is not for us
@@ -470,6 +473,21 @@ class RobotRuntime:
         self.stats.frames += 1
         self._latest = arrival
         self._trigger.on_frame(arrival)
+
+    def _is_firmware_shutdown(self, heartbeat: Heartbeat, from_link: str) -> bool:
+        """My own firmware, on my firmware link, says it goes away for good (SIL: the episode is over)."""
+        return (heartbeat.role is Role.FIRMWARE and heartbeat.status is RobotStatus.SHUTDOWN
+                and heartbeat.robot_id == self.config.robot_id and from_link == "firmware")
+
+    def _on_firmware_shutdown(self, now: float) -> None:
+        """End the loop as a clean stop does (one stop, links closed; the CLI exits 0): nobody is left to drive."""
+        if self.firmware_shut_down:
+            return
+        self.firmware_shut_down = True
+        self.log.info("robot %d: the firmware shuts down (the SIL bridge: its episode is over); stopping",
+                      self.config.robot_id)
+        self._tick_log.write({"event": "firmware_shutdown"}, now)
+        self.request_stop()
 
     def _on_duplicate(self, heartbeat: Heartbeat, now: float) -> None:
         """Another runtime speaks for our robot id: stop the robot and end the loop (the CLI exits with code 3)."""

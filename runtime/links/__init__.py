@@ -7,6 +7,8 @@ Address forms (scheme, then the transport's own part)::
     can:socketcan:can0                    a real CAN interface on the robot
     mavlink:udpin:0.0.0.0:14553           MAVLink 2 listening on a UDP port
     mavlink:udpout:127.0.0.1:14553        MAVLink 2 sending to a UDP peer
+    mavlink:tcp:127.0.0.1:5760            MAVLink 2 TCP client (ArduPilot SITL's port); reconnects
+    mavlink:tcpin:0.0.0.0:5760            MAVLink 2 TCP server (every client that connects)
     mavlink:serial:/dev/ttyAMA0:115200    MAVLink 2 on a serial port
     memory:swarm                          in-process channel "swarm" (one process: tests, tools)
 

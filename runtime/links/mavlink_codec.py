@@ -409,6 +409,11 @@ class MavlinkCodec:
         self.last_feed_peer = None
         return self._decode_all(self.framer.feed(data))
 
+    def feed_frames(self, framed: list[bytes | MalformedFrame]) -> list[Decoded]:
+        """Decode what a stream port framed itself (one framer per TCP connection), as :meth:`feed` does."""
+        self.last_feed_peer = None
+        return self._decode_all(framed)
+
     def decode(self, frame: bytes | bytearray) -> Record | None:
         """The record that one datagram's bytes complete, or ``None`` (nothing for this role yet).
 

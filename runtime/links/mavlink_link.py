@@ -1,4 +1,4 @@
-"""MAVLink 2 transport: the swarm records over UDP (unicast, broadcast, multicast) or serial.
+"""MAVLink 2 transport: the swarm records over UDP (unicast, broadcast, multicast), TCP or serial.
 
 Address forms (``open_link(address, robot_id=3, role="runtime", signing_key=key)``)::
 
@@ -6,7 +6,13 @@ Address forms (``open_link(address, robot_id=3, role="runtime", signing_key=key)
     mavlink:udpout:<host>:<port>           send to host:port; only host:port is heard (connected)
     mavlink:udpbcast:<broadcast addr>:<port>  broadcast to the subnet, listen on the port
     mavlink:mcast:<group>:<port>           IP multicast (loopback on, port shared by processes)
+    mavlink:tcp:<host>:<port>              TCP client; reconnects when the server goes away
+    mavlink:tcpin:<host>:<port>            TCP server; every client that connects is served
     mavlink:serial:<device>:<baud>         serial port (needs ``pip install pyserial``)
+
+``tcp``/``tcpin`` mean what they mean to pymavlink's ``mavutil`` (ArduPilot SITL listens on
+``tcp:5760``); TCP and serial are byte streams (:mod:`~runtime.links.mavlink_tcp`,
+:mod:`~runtime.links.mavlink_serial`), framed per connection.
 
 Options: ``robot_id`` (= MAVLink system id; optional only for ``role="bridge"``, where it
 makes a ``udpin`` bridge link answer only that robot's runtime),
@@ -53,7 +59,6 @@ from __future__ import annotations
 
 import collections
 import errno
-import importlib
 import logging
 import select
 import socket
@@ -69,7 +74,9 @@ from runtime.errors import ConfigError, UnknownNameError
 from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
 from runtime.links.mavlink_codec import CodecCounters, Decoded, MavlinkCodec, SequenceGap
 from runtime.keys import load_signing_key
+from runtime.links.mavlink_serial import SerialPort
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig, process_replay_guard
+from runtime.links.mavlink_tcp import TcpClient, TcpServer, open_tcp
 from runtime.links.mavlink_udp import PeerPin, open_udp_socket, send_datagram
 from runtime.messages import Record, Role
 from runtime.protocol import MAVLINK_MAX_DATAGRAM_BYTES, MAVLINK_MAX_FRAMES_PER_DATAGRAM
@@ -84,9 +91,13 @@ ADDRESS_FORMS = (
     "mavlink:udpout:<host>:<port>",
     "mavlink:udpbcast:<broadcast-address>:<port>",
     "mavlink:mcast:<group>:<port>",
+    "mavlink:tcp:<host>:<port>",
+    "mavlink:tcpin:<host>:<port>",
     "mavlink:serial:<device>:<baud>",
 )
-_KINDS = ("udpin", "udpout", "udpbcast", "mcast", "serial")
+_KINDS = ("udpin", "udpout", "udpbcast", "mcast", "tcp", "tcpin", "serial")
+#: the kinds that are byte streams (framed per connection by their port, not per datagram)
+_STREAM_KINDS = ("tcp", "tcpin", "serial")
 #: one byte more than a datagram may hold, so a longer one shows as too long (the kernel drops the rest)
 _RECV_BYTES = MAVLINK_MAX_DATAGRAM_BYTES + 1
 #: datagrams read after a recv deadline before giving up (a flood must not stall the caller)
@@ -215,7 +226,7 @@ class MavlinkLink(Link):
             robot_id,
             signing=signing,
             contract=contract,
-            framing="stream" if kind == "serial" else "datagram",
+            framing="stream" if kind in _STREAM_KINDS else "datagram",
             clock=clock,
             replay_guard=replay_guard,
             velocity_frame=velocity_frame,
@@ -224,14 +235,18 @@ class MavlinkLink(Link):
         self._send_lock = threading.Lock()
         self._lose_next = 0
         self._sock: socket.socket | None = None
-        self._serial: Any = None
+        self._port: SerialPort | TcpClient | TcpServer | None = None  # a byte stream (serial, tcp, tcpin)
         self._peer: tuple[Any, ...] | None = None  # where a udpout/udpbcast/mcast link sends
         #: udpin: the rule choosing where replies go (None for the other kinds)
         self.peer_pin: PeerPin | None = None
         self.local_address: tuple[Any, ...] | None = None
         try:
             if kind == "serial":
-                self._open_serial()
+                self._port = SerialPort(self.parsed_address.host, self.parsed_address.port, self.address)
+            elif kind in ("tcp", "tcpin"):
+                self._port = open_tcp(kind, self.parsed_address.host, self.parsed_address.port, self.address)
+                if isinstance(self._port, TcpServer):
+                    self.local_address = self._port.local_address
             else:
                 self._open_udp(kind, interface)
         except BaseException:
@@ -245,18 +260,6 @@ class MavlinkLink(Link):
         self.local_address = self._sock.getsockname()
         if kind == "udpin":
             self.peer_pin = PeerPin(self.address)
-
-    def _open_serial(self) -> None:
-        try:
-            serial = importlib.import_module("serial")
-        except ImportError:
-            raise LinkError(
-                f"{self.address}: MAVLink over serial needs pyserial, which is not installed: pip install pyserial"
-            ) from None
-        try:
-            self._serial = serial.Serial(self.parsed_address.host, self.parsed_address.port, timeout=0)
-        except (OSError, ValueError) as exc:  # serial.SerialException is an OSError
-            raise LinkError(f"{self.address}: cannot open serial port: {exc}") from None
 
     # ---- hooks -----------------------------------------------------------------------------
     def _send_record(self, record: Record) -> None:
@@ -329,11 +332,8 @@ class MavlinkLink(Link):
             self._transmit(bytes(data))
 
     def _transmit(self, data: bytes) -> None:
-        if self._serial is not None:
-            try:
-                self._serial.write(data)
-            except (OSError, ValueError) as exc:
-                raise LinkError(f"{self.address}: serial write failed: {exc}") from None
+        if self._port is not None:
+            self._port.write(data)  # a stream: LinkBusy while a TCP peer is missing, LinkError when dead
             return
         assert self._sock is not None
         if self.peer is None:
@@ -367,8 +367,10 @@ class MavlinkLink(Link):
         """Wait at most ``timeout_s`` for bytes and decode them; False on timeout or close."""
         if self._closed:
             return False
-        if self._serial is not None:
-            return self._read_serial(timeout_s)
+        if self._port is not None:
+            framed = self._port.read(timeout_s)
+            self._queue.extend(self.codec.feed_frames(framed))
+            return bool(framed)
         sock = self._sock
         assert sock is not None
         try:
@@ -395,41 +397,19 @@ class MavlinkLink(Link):
         self._queue.extend(items)
         return True
 
-    def _read_serial(self, timeout_s: float) -> bool:
-        ser = self._serial
-        try:
-            ser.timeout = timeout_s
-            waiting = ser.in_waiting
-            data = ser.read(waiting if waiting else 1)
-            if data and not waiting:
-                more = ser.in_waiting
-                if more:
-                    data += ser.read(more)
-        except (OSError, ValueError, TypeError) as exc:
-            if self._closed:
-                return False
-            raise LinkError(f"{self.address}: serial read failed: {exc}") from None
-        if not data:
-            return False
-        self._queue.extend(self.codec.feed(data))
-        return True
-
     def _fileno(self) -> int:
         if self._sock is not None:
             return self._sock.fileno()
-        if self._serial is not None:
-            return int(self._serial.fileno())
+        if self._port is not None:
+            return self._port.fileno()
         return -1
 
     def _close(self) -> None:
         self.codec.release()
         if self._sock is not None:
             self._sock.close()
-        if self._serial is not None:
-            try:
-                self._serial.close()
-            except Exception:  # closing must not fail
-                log.debug("%s: error closing serial port", self.address, exc_info=True)
+        if self._port is not None:
+            self._port.close()
 
     @property
     def counters(self) -> CodecCounters:

@@ -5,14 +5,17 @@
 * ``mavlink-udp-signed``: the same with MAVLink 2 signing on both ends.
 * ``mavlink-mcast``: firmware and runtime of robot 3 plus ``neighbour`` (the runtime of
   robot 4) on one multicast group over the loopback interface.
+* ``mavlink-tcp`` (and ``-signed``): the firmware listens (``tcpin`` on an ephemeral port, as
+  ArduPilot SITL does), the runtime connects (``tcp``); one byte stream each way.
 
 Each end is a device of its own, so each has its own signing replay state
 (``replay_guard=ReplayGuard()``): ends sharing one process's state would take each
 other's frames for this process's own traffic replayed between its links.
 
 Fault injection: a corrupted frame is a genuine (signed, where signing is on) HEARTBEAT
-of robot 3 with one payload bit flipped, sent from a raw socket; a lost record is one
-the firmware link encodes (using up its header sequence numbers) and does not transmit.
+of robot 3 with one payload bit flipped, sent from a raw socket (on TCP: written into the
+firmware's stream to the runtime); a lost record is one the firmware link encodes (using up
+its header sequence numbers) and does not transmit.
 """
 
 from __future__ import annotations
@@ -137,9 +140,35 @@ def make_mcast_pair(key: bytes | None = None) -> MavlinkLinkPair:
     )
 
 
+def make_tcp_pair(key: bytes | None) -> MavlinkLinkPair:
+    firmware = open_link("mavlink:tcpin:127.0.0.1:0", robot_id=ROBOT, role="firmware", signing_key=key,
+                         replay_guard=ReplayGuard())
+    try:
+        port = firmware.local_address[1]
+        runtime = open_link(f"mavlink:tcp:127.0.0.1:{port}", robot_id=ROBOT, role="runtime", signing_key=key,
+                            replay_guard=ReplayGuard())
+    except BaseException:
+        firmware.close()
+        raise
+
+    def close() -> None:
+        runtime.close()
+        firmware.close()
+
+    return MavlinkLinkPair(
+        firmware=firmware,
+        runtime=runtime,
+        inject_corrupt_to_runtime=lambda: firmware.inject_datagram(corrupt_heartbeat(key)),
+        lose_next_from_firmware=firmware.simulate_loss,
+        close=close,
+    )
+
+
 PAIRS: dict[str, Callable[[], LinkPair]] = {
     "mavlink-udp": lambda: make_udp_pair(None),
     "mavlink-udp-signed": lambda: make_udp_pair(TEST_KEY),
     "mavlink-mcast": lambda: make_mcast_pair(None),
     "mavlink-mcast-signed": lambda: make_mcast_pair(TEST_KEY),
+    "mavlink-tcp": lambda: make_tcp_pair(None),
+    "mavlink-tcp-signed": lambda: make_tcp_pair(TEST_KEY),
 }

@@ -414,7 +414,7 @@ def test_a_port_in_use_is_a_clear_link_error() -> None:
 
 def test_an_unknown_address_form_lists_the_valid_ones() -> None:
     with pytest.raises(UnknownNameError) as info:
-        open_link("mavlink:tcp:127.0.0.1:5760", robot_id=ROBOT)
+        open_link("mavlink:quic:127.0.0.1:5760", robot_id=ROBOT)  # tcp is a form now (mavlink_tcp)
     for form in ADDRESS_FORMS:
         assert form in str(info.value)
     with pytest.raises(ConfigError, match="port"):

@@ -1,10 +1,10 @@
-"""UDP port helpers: ports nobody on this host uses, so parallel test runs never collide."""
+"""UDP and TCP port helpers: ports nobody on this host uses, so parallel test runs never collide."""
 
 from __future__ import annotations
 
 import socket
 
-__all__ = ["ANY_INTERFACE", "LOOPBACK", "free_udp_port", "udp_port_is_free"]
+__all__ = ["ANY_INTERFACE", "LOOPBACK", "free_tcp_port", "free_udp_port", "udp_port_is_free"]
 
 LOOPBACK = "127.0.0.1"
 #: bind address meaning every interface (a port free here is free for a multicast group too)
@@ -14,6 +14,13 @@ ANY_INTERFACE = ""
 def free_udp_port(host: str = LOOPBACK) -> int:
     """A UDP port free on ``host`` right now (:data:`ANY_INTERFACE`: free on all of them)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind((host, 0))
+        return probe.getsockname()[1]
+
+
+def free_tcp_port(host: str = LOOPBACK) -> int:
+    """A TCP port free on ``host`` right now (nothing listens there)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind((host, 0))
         return probe.getsockname()[1]
 
