@@ -59,13 +59,13 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: suffix -> (kind, what reads it); the one list every ``--record`` option and ``swarm-replay`` accept
-RECORDING_FORMATS: dict[str, tuple[str, str]] = {
-    ".tlog": ("mavlink", "MAVLink 2 telemetry log (mavlogdump, MAVProxy, QGroundControl)"),
-    ".asc": ("can", "Vector ASCII CAN log (python-can, CANalyzer)"),
-    ".blf": ("can", "Vector binary CAN log (python-can, CANalyzer)"),
-    ".log": ("can", "can-utils candump log (python-can, canplayer)"),
-    ".csv": ("can", "python-can CSV (no CAN FD flag, no direction)"),
+#: suffix -> (kind, format, tools that read it); the one list every ``--record`` option and ``swarm-replay`` accept
+RECORDING_FORMATS: dict[str, tuple[str, str, str]] = {
+    ".tlog": ("mavlink", "MAVLink 2 telemetry log", "mavlogdump, MAVProxy, QGroundControl"),
+    ".asc": ("can", "Vector ASCII CAN log", "python-can, CANalyzer"),
+    ".blf": ("can", "Vector binary CAN log", "python-can, CANalyzer"),
+    ".log": ("can", "can-utils candump log", "python-can, canplayer"),
+    ".csv": ("can", "python-can CSV log", "python-can; no CAN FD flag, no direction"),
 }
 #: longest time a written record may wait in the writer's buffer before it is flushed
 FLUSH_PERIOD_S = 0.5
@@ -75,8 +75,8 @@ _TLOG_STAMP = struct.Struct(">Q")
 
 
 def _known_formats() -> str:
-    mavlink = [s for s, (kind, _) in RECORDING_FORMATS.items() if kind == "mavlink"]
-    can = [s for s, (kind, _) in RECORDING_FORMATS.items() if kind == "can"]
+    mavlink = [s for s, (kind, _, _) in RECORDING_FORMATS.items() if kind == "mavlink"]
+    can = [s for s, (kind, _, _) in RECORDING_FORMATS.items() if kind == "can"]
     return f"{', '.join(mavlink)} (MAVLink), {', '.join(can)} (CAN, python-can)"
 
 

@@ -119,8 +119,7 @@ def _read_tlog(path: Path, contract: Contract) -> tuple[list[RecordedEntry], int
         length = _frame_length(data, start)
         if length is None:
             if pos == 0:
-                raise RecordingError(f"{path}: not a MAVLink telemetry log (.tlog: an 8-byte time, then a MAVLink "
-                                     "frame, repeated); no MAVLink frame after the first 8 bytes")
+                raise _not_a_tlog(path)
             if entries:
                 log.warning("%s: %d byte(s) after offset %d are no telemetry log entry; read up to there",
                             path, len(data) - pos, pos)
@@ -136,7 +135,14 @@ def _read_tlog(path: Path, contract: Contract) -> tuple[list[RecordedEntry], int
             elif isinstance(item, Record):
                 entries.append(RecordedEntry(time_s, item))
         pos = start + length
+    if data and pos == 0:
+        raise _not_a_tlog(path)  # shorter than one entry
     return entries, undecoded, decoder.quantise
+
+
+def _not_a_tlog(path: Path) -> RecordingError:
+    return RecordingError(f"{path}: not a MAVLink telemetry log (.tlog: an 8-byte time, then a MAVLink frame, "
+                          "repeated); no MAVLink frame after the first 8 bytes")
 
 
 # ---- CAN logs (python-can) ----------------------------------------------------------------------
