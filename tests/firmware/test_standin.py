@@ -1,0 +1,109 @@
+"""Real ``swarm-runtime`` processes against the C firmware's stand-in robot (``swarm-fw-standin``).
+
+The stand-in is the reference firmware library with a HAL on sockets; alone (no bridge) it is a
+robot on a bench: nothing within sensor range, its pose integrating its wheel speeds.  A
+runtime drives it over MAVLink (unsigned and signed) and CAN (classic, authenticated; FD in test_can_parity.py), and
+when the runtime is killed the firmware's own watchdog stops the wheels within 0.5 s.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from runtime.contract import CONTRACT_V1
+from tests.support.firmware import standin_argv
+from tests.support.keys import write_key_file
+from tests.support.logs import read_jsonl
+from tests.support.network import free_udp_port
+from tests.support.policies import make_test_model
+
+pytestmark = pytest.mark.slow
+
+TAU = CONTRACT_V1.tau_s
+ROBOT = 4
+
+
+@pytest.fixture(scope="module")
+def forward_model(tmp_path_factory) -> Path:
+    return make_test_model(tmp_path_factory.mktemp("models") / "forward.onnx", seed=1)
+
+
+def _runtime(processes, name: str, model: Path, link: str, log: Path, key: Path | None, *extra: str):
+    argv = [sys.executable, "-m", "runtime.cli", "--robot-id", str(ROBOT), "--model", str(model),
+            "--firmware-link", link, "--log", str(log), "-q", "--guard", "off", *extra]
+    argv += ["--signing-key", str(key)] if key is not None else []
+    return processes.start(argv, name)
+
+
+def _wait_for(predicate, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def _links(kind: str) -> tuple[str, str]:
+    """(the stand-in's link, the runtime's link) for a transport."""
+    port = free_udp_port()
+    if kind == "mavlink":
+        return f"mavlink:udpin:127.0.0.1:{port}", f"mavlink:udpout:127.0.0.1:{port}"
+    bus = f"can:udp_multicast:239.74.163.2:{port}"
+    return bus, bus
+
+
+@pytest.mark.parametrize("kind,signed", [("mavlink", False), ("mavlink", True), ("can", False), ("can", True)],
+                         ids=["mavlink", "mavlink-signed", "can", "can-authenticated"])
+def test_a_runtime_drives_the_c_firmware_every_tick_and_its_exit_stop_stops_the_wheels(
+        standin_program, processes, tmp_path, forward_model, kind, signed):
+    key = write_key_file(tmp_path / "swarm.key") if signed else None
+    fw_link, rt_link = _links(kind)
+    fw_log, rt_log = tmp_path / "fw.jsonl", tmp_path / "rt.jsonl"
+    robot = processes.start(standin_argv(standin_program, ROBOT, fw_link, key_file=key, log=fw_log), "robot")
+    _wait_for(lambda: any(e["event"] == "start" for e in read_jsonl(fw_log)), 10, "the stand-in to start")
+    runtime = _runtime(processes, "runtime", forward_model, rt_link, rt_log, key, "--max-ticks", "15",
+                       *([] if signed or kind == "mavlink" else ["--insecure"]))
+    assert runtime.wait(60) == 0, processes.output("runtime")
+    time.sleep(0.2)
+    assert processes.stop(robot, signal.SIGTERM) == 0, processes.output("robot")
+    ticks = [e for e in read_jsonl(rt_log) if e.get("event") == "tick"]
+    assert len(ticks) == 15 and all(t["frame_status"] == "OK" and t["action"] == 1 for t in ticks)
+    seqs = [t["frame_seq"] for t in ticks]
+    assert seqs == sorted(set(seqs)), "one command per frame, in order"
+    links = read_jsonl(rt_log)[-1]["links"]["firmware"]
+    assert links["malformed"] == 0 and links["rejected"] == 0
+    events = read_jsonl(fw_log)
+    commands = [e for e in events if e["event"] == "command"]
+    assert len(commands) >= 15 and commands[-1]["action"] == -1, "the runtime's exit stop is the last command"
+    final = events[-1]
+    assert final["event"] == "exit" and final["counters"]["malformed"] == 0 and final["counters"]["rejected"] == 0
+    wheels = [e for e in events if e["event"] == "wheels"]
+    assert wheels[-1]["left_mps"] == 0.0 and wheels[-1]["right_mps"] == 0.0
+    assert any(w["left_mps"] > 0.0 for w in wheels), "the wheels drove forward"
+
+
+def test_a_killed_runtime_the_firmware_watchdog_stops_the_wheels_within_half_a_second(
+        standin_program, processes, tmp_path, forward_model):
+    fw_link, rt_link = _links("mavlink")
+    fw_log, rt_log = tmp_path / "fw.jsonl", tmp_path / "rt.jsonl"
+    robot = processes.start(standin_argv(standin_program, ROBOT, fw_link, log=fw_log), "robot")
+    runtime = _runtime(processes, "runtime", forward_model, rt_link, rt_log, None)
+    _wait_for(lambda: sum(e["event"] == "command" for e in read_jsonl(fw_log)) >= 5, 60, "5 commands")
+    processes.stop(runtime, signal.SIGKILL)  # no goodbye: no stop command
+    time.sleep(0.5 + 2 * TAU)
+    processes.stop(robot, signal.SIGTERM)
+    events = read_jsonl(fw_log)
+    last_command = [e for e in events if e["event"] == "command"][-1]
+    stopped = [e for e in events if e["event"] == "status" and e["status"] == "STOPPED_BY_TIMEOUT"]
+    assert last_command["action"] == 1, "the robot was driving"
+    assert len(stopped) == 1
+    delay = stopped[0]["t_s"] - last_command["t_s"]
+    # 0.5 s by the firmware's millisecond clock (hence 1 ms below), and not a poll period later
+    assert 0.499 <= delay <= 0.5 + 0.02, f"the watchdog stopped the wheels {delay:.4f} s after the last command"
+    wheels = [e for e in events if e["event"] == "wheels" and e["t_s"] >= stopped[0]["t_s"] - 0.001]
+    assert wheels and wheels[0]["left_mps"] == 0.0 and wheels[0]["right_mps"] == 0.0
+    assert events[-1]["counters"]["watchdog_stops"] == 1
