@@ -22,7 +22,7 @@ from runtime.cli_args import EXIT_DUPLICATE_ID, EXIT_INTERNAL, command, command_
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
-from runtime.protocol import CAN_UDP_GROUP, LINK_KINDS, SIL_HOST, SIL_PORT_BASE, sil_firmware_address
+from runtime.protocol import CAN_UDP_GROUP, LINK_KINDS, MAVLINK_VELOCITY_FRAMES, SIL_HOST, SIL_PORT_BASE, sil_firmware_address
 from runtime.rules import rule_names
 
 __all__ = ["main"]
@@ -41,6 +41,9 @@ link addresses (--firmware-link, --neighbour-link):
                                    e.g. mavlink:udpbcast:192.168.1.255:14550
   mavlink:mcast:<group>:<port>     MAVLink 2, IP multicast (neighbour radio between runtimes)
                                    e.g. mavlink:mcast:239.0.0.1:14550
+  mavlink:tcp:<host>:<port>        MAVLink 2, TCP client (reconnects), e.g. ArduPilot SITL:
+                                   mavlink:tcp:127.0.0.1:5760
+  mavlink:tcpin:<host>:<port>      MAVLink 2, TCP server (every client that connects)
   mavlink:serial:<device>:<baud>   MAVLink 2 on a serial port (needs pyserial)
                                    e.g. mavlink:serial:/dev/ttyAMA0:115200
   can:socketcan:<ifname>           CAN on a SocketCAN interface, e.g. can:socketcan:can0
@@ -103,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="record every record received and sent, for swarm-replay and the standard tools: "
                         "FILE.tlog (MAVLink), .asc, .blf, .log or .csv (CAN, python-can); docs/record_replay.md")
+    p.add_argument("--mavlink-frame", choices=tuple(MAVLINK_VELOCITY_FRAMES), default=None,
+                   help="a MAVLink firmware link's WheelCommand velocity frame: body_ned (default; ArduPilot Rover and "
+                        "PX4 both accept it), body_frd or local_ned (docs/protocol_mavlink.md, section 5.3)")
     p.add_argument("--max-ticks", type=int, metavar="K", help="stop (sending stop) after K policy steps")
     p.add_argument("--guard", default="on", metavar="on|off",
                    help="safety guard: stop when no neighbour is heard within 1.5 m for 3 ticks or an obstacle "
@@ -126,6 +132,8 @@ def _resolve_links(args: argparse.Namespace) -> tuple[str, str | None]:
     else:
         firmware = sil_firmware_address(args.link or "mavlink", args.robot_id, "runtime", port_base=args.port_base)
     neighbour = args.neighbour_link
+    if args.mavlink_frame is not None and _scheme(firmware) != "mavlink":
+        raise ConfigError(f"--mavlink-frame applies to a MAVLink firmware link; this one is {firmware}")
     if args.signing_key is not None:
         if not args.signing_key.is_file():
             raise ConfigError(f"--signing-key {args.signing_key}: no such file")
@@ -134,10 +142,10 @@ def _resolve_links(args: argparse.Namespace) -> tuple[str, str | None]:
     return firmware, neighbour
 
 
-def _open(address: str, robot_id: int, role: str, signing_key: Path | None) -> Any:
+def _open(address: str, robot_id: int, role: str, signing_key: Path | None, **extra: Any) -> Any:
     from runtime.links import open_link
 
-    options: dict[str, Any] = {"robot_id": robot_id, "role": role}
+    options: dict[str, Any] = {"robot_id": robot_id, "role": role, **extra}
     if signing_key is not None:
         options["signing_key_file"] = signing_key
     return open_link(address, **options)
@@ -170,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
         # the model first: a refused model must not leave a port bound, even briefly
         task = args.task or ("dispersion" if args.model is None else None)
         policy = load_policy_for(task, args.model, config.contract, expected_sha256=pinned, swarm_key=key)
-        links.append(_open(firmware_address, args.robot_id, "runtime", args.signing_key))
+        frame = {"velocity_frame": args.mavlink_frame} if args.mavlink_frame is not None else {}
+        links.append(_open(firmware_address, args.robot_id, "runtime", args.signing_key, **frame))
         if neighbour_address is not None:
             links.append(_open(neighbour_address, args.robot_id, "neighbour", args.signing_key))
         # after opening: a link that cannot be opened is the more concrete problem; nothing was sent yet

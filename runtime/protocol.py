@@ -191,11 +191,13 @@ def check_port_base(port_base: int, n_robots: int) -> int:
 
 
 def sil_firmware_address(kind: str, robot_id: int, side: str, *, port_base: int | None = None,
-                         group: str = CAN_UDP_GROUP) -> str:
+                         group: str = CAN_UDP_GROUP, host: str = SIL_HOST) -> str:
     """Robot ``robot_id``'s firmware-link address in the local SIL layout.
 
     ``kind``: ``mavlink`` or ``can``; ``side``: ``runtime`` (the robot's process) or ``bridge``
     (the firmware side).  On CAN both sides join the same bus, so the address is the same.
+    ``host`` (MAVLink): where the bridge listens (its side) or what the runtime sends to (its
+    side); default :data:`SIL_HOST`.
     """
     if kind not in LINK_KINDS:
         raise ConfigError(f"unknown link kind {kind!r}; valid: {', '.join(LINK_KINDS)}")
@@ -207,5 +209,5 @@ def sil_firmware_address(kind: str, robot_id: int, side: str, *, port_base: int 
         raise ConfigError(f"--port-base {base} + robot id {robot_id} = port {port}; ports are 1..65535")
     if kind == "mavlink":
         mode = "udpout" if side == "runtime" else "udpin"
-        return f"mavlink:{mode}:{SIL_HOST}:{port}"
+        return f"mavlink:{mode}:{f'[{host}]' if ':' in host else host}:{port}"
     return f"can:udp_multicast:{group}:{port}"

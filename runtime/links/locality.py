@@ -5,9 +5,9 @@ it gives its processes).  An address is **local** when nothing outside this host
 send on it or hear it:
 
 * ``memory:...`` (one process) and ``can:virtual:...`` (python-can's in-process bus);
-* ``mavlink:udpin|udpout|udpbcast|mcast:<host>:<port>`` whose host is a loopback address
-  (127.0.0.0/8, ``::1``, ``localhost``) -- a ``udpin`` on ``0.0.0.0`` listens on every
-  interface and is *not* local;
+* ``mavlink:udpin|udpout|udpbcast|mcast|tcp|tcpin:<host>:<port>`` whose host is a loopback address
+  (127.0.0.0/8, ``::1``, ``localhost``) -- a ``udpin`` (or ``tcpin``) on ``0.0.0.0`` listens on
+  every interface and is *not* local;
 * ``can:udp_multicast:<group>`` whose group is IPv6 interface-local (``ff?1::/16``), the one
   multicast scope that never leaves the host.
 
@@ -32,7 +32,8 @@ __all__ = ["is_local_address", "non_local_addresses", "require_signing"]
 
 log = logging.getLogger(__name__)
 
-_MAVLINK_UDP_KINDS = ("udpin", "udpout", "udpbcast", "mcast")
+#: MAVLink address kinds whose host decides locality (UDP and TCP; serial never is local)
+_MAVLINK_UDP_KINDS = ("udpin", "udpout", "udpbcast", "mcast", "tcp", "tcpin")
 
 
 def _is_loopback_host(host: str) -> bool:

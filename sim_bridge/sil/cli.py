@@ -23,7 +23,7 @@ from typing import Any
 from runtime.cli_args import command, command_parser, fail, setup_logging
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import GUARD_CHOICES
-from runtime.protocol import SIL_PORT_BASE
+from runtime.protocol import SIL_HOST, SIL_PORT_BASE
 
 __all__ = ["sim_main", "sil_main"]
 
@@ -59,6 +59,29 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="record every robot's firmware link for swarm-replay, one file per robot: FILE's name with "
                         ".robotN before its suffix (.tlog MAVLink; .asc, .blf, .log, .csv CAN); docs/record_replay.md")
+    p.add_argument("--listen", default=None, metavar="HOST",
+                   help="--link mavlink: the bridge's robot links listen on this address of this machine (default "
+                        "%s; 0.0.0.0: every interface, for runtimes on other machines; unsigned, it needs --insecure)"
+                        % SIL_HOST)
+    p.add_argument("--gcs", action="append", default=[], metavar="ADDR",
+                   help="ground-station feed: every robot as a MAVLink vehicle on ADDR, e.g. "
+                        "mavlink:udpout:127.0.0.1:14550 or mavlink:tcpin:0.0.0.0:5760 (repeatable; docs/protocol_mavlink.md)")
+    p.add_argument("--origin", default=None, metavar="LAT,LON",
+                   help="with --gcs: where the world frame's origin lies (degrees), so GLOBAL_POSITION_INT puts the "
+                        "robots on the ground station's map (flat earth around it)")
+
+
+def _ground_station(args: argparse.Namespace) -> tuple[list[str], Any]:
+    """The checked ``--gcs`` addresses and ``--origin`` (a GeoOrigin or None); ConfigError (one line) if refused."""
+    from runtime.links.mavlink_geo import parse_origin
+    from sim_bridge.sil.ground_station import check_gcs_address
+
+    addresses = [check_gcs_address(a) for a in args.gcs]
+    origin = parse_origin(args.origin) if args.origin is not None else None
+    if origin is not None and not addresses:
+        raise ConfigError("--origin places the robots on a ground station's map: it needs --gcs ADDR, "
+                          "the feed that carries their GLOBAL_POSITION_INT")
+    return addresses, origin
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -128,6 +151,7 @@ def sim_main(argv: list[str] | None = None) -> int:
 
             check_recording_path(args.record)
         check_view_options(live_view=args.live_view, mcap=args.mcap)
+        gcs_addresses, origin = _ground_station(args)
         key = load_signing_key(None, args.signing_key_file) if args.signing_key_file is not None else None
         config = BridgeConfig(
             task=args.task, n_robots=args.robots, link=args.link, port_base=args.port_base,
@@ -135,6 +159,7 @@ def sim_main(argv: list[str] | None = None) -> int:
             stop_when_settled=not args.no_settle_stop, answer_timeout_s=args.answer_timeout_s,
             join_timeout_s=60.0 if args.join_timeout_s is None else args.join_timeout_s,
             signing_key=key, cut_links=tuple(args.cut_link), relay=not args.no_relay, record=args.record,
+            listen_host=SIL_HOST if args.listen is None else args.listen,
         )
         require_signing([config.plan.bridge_address(k) for k in range(1, config.n_robots + 1)], signed=key is not None,
                         insecure=args.insecure, key_option="--signing-key-file")
@@ -147,7 +172,12 @@ def sim_main(argv: list[str] | None = None) -> int:
         try:
             live_url = attach_views(bridge.observers, run=config.describe(bridge.fault_profile.name),
                                     live_view=args.live_view, mcap=args.mcap)
+            from sim_bridge.sil.ground_station import GroundStationFeed
+
+            for address in gcs_addresses:  # observers: the run's finish and close reach them
+                bridge.observers.add(GroundStationFeed(address, config.n_robots, origin, bridge.contract))
         except BaseException:
+            bridge.observers.close(raise_errors=False)
             bridge.close()
             raise
     except SwarmError as exc:
@@ -234,6 +264,8 @@ def _sil_parser() -> argparse.ArgumentParser:
     p.add_argument("--neighbour-link", metavar="ADDR", default=None,
                    help="runtimes broadcast neighbour states on this shared link (e.g. mavlink:mcast:239.0.0.1:14550) "
                         "instead of through the bridge's radio; real time, no message faults")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow the bridge's unsigned links on an address other machines can reach (--listen; loud warning)")
     p.add_argument("--timeout-s", type=float, default=None, metavar="S", help="wall-clock limit of the whole run")
     p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep every process's logs in DIR")
     from sim_bridge.sil.views import add_view_options
@@ -247,7 +279,7 @@ def sil_main(argv: list[str] | None = None) -> int:
     prog = "swarm-sil"
     args = _sil_parser().parse_args(argv)
     setup_logging(args, default=logging.WARNING)
-    from runtime.links.locality import non_local_addresses
+    from runtime.links.locality import non_local_addresses, require_signing
     from sim_bridge.sil.launcher import SilConfig, SilError, SilRun, run_sil
     from sim_bridge.sil.report import format_report
     from sim_bridge.sil.views import check_view_options, write_run_animation
@@ -263,7 +295,14 @@ def sil_main(argv: list[str] | None = None) -> int:
             record=args.record,
             work_dir=args.logs, keep_logs=args.logs is not None, neighbour_link=args.neighbour_link,
             guard=args.guard == "on", live_view=live_view, mcap=args.mcap,
+            listen_host=SIL_HOST if args.listen is None else args.listen, gcs=tuple(_ground_station(args)[0]),
+            origin=args.origin,
         )
+        if args.listen is not None:  # the bridge's own links: the same opt-in swarm-sim asks for
+            listening = config.bridge_config().plan
+            require_signing([listening.bridge_address(k) for k in range(1, config.n_robots + 1)],
+                            signed=config.signing_key_file is not None, insecure=args.insecure,
+                            key_option="--signing-key-file")
     except SwarmError as exc:
         return fail(prog, str(exc))
     try:

@@ -7,6 +7,8 @@ to both sides of every robot's link.
 
 from __future__ import annotations
 
+import errno
+import socket
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +22,28 @@ from sim_bridge.world.faults import FaultProfile, load_fault_profile
 from sim_bridge.world.tasks import get_task
 from sim_bridge.world.twin import MAX_ROBOTS, MIN_ROBOTS
 
-__all__ = ["BridgeConfig", "LinkPlan", "link_plan"]
+__all__ = ["BridgeConfig", "LinkPlan", "link_plan", "check_listen_host", "WILDCARD_HOSTS"]
+
+#: Listen addresses meaning "every interface of this machine" (a runtime here reaches them on loopback).
+WILDCARD_HOSTS = {"0.0.0.0": "127.0.0.1", "::": "::1"}
+
+
+def check_listen_host(host: str) -> str:
+    """``host`` if this machine can listen on it (one of its own addresses, or a wildcard); else a one-line ConfigError."""
+    try:
+        family, _, _, _, sockaddr = socket.getaddrinfo(host, 0, type=socket.SOCK_DGRAM)[0]
+    except (socket.gaierror, UnicodeError):
+        raise ConfigError(f"--listen {host!r}: no such host; give an address of this machine "
+                          "(or 0.0.0.0 for all of them)") from None
+    with socket.socket(family, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind(sockaddr)  # port 0: only asks whether the address is ours
+        except OSError as exc:
+            if exc.errno == errno.EADDRNOTAVAIL:
+                raise ConfigError(f"--listen {host}: this machine has no such address; give one of its own "
+                                  "(ip addr shows them) or 0.0.0.0 for all of them") from None
+            raise ConfigError(f"--listen {host}: cannot listen there: {exc.strerror or exc}") from None
+    return host
 
 
 # ---- addresses --------------------------------------------------------------------------------
@@ -28,16 +51,24 @@ __all__ = ["BridgeConfig", "LinkPlan", "link_plan"]
 class LinkPlan:
     """Where each robot's firmware link lives, for the runtime's side and the bridge's.
 
-    ``kind`` is ``mavlink`` (UDP on 127.0.0.1, the runtime sends to ``port_base + id``,
-    the bridge listens there), ``can`` (each robot its own ``udp_multicast`` bus
-    ``group:port_base + id``; both sides join it) or ``template``: a CAN address with
-    ``{id}`` in it, the same for both sides (e.g. ``can:socketcan:vcan{id}``).
+    ``kind`` is ``mavlink`` (UDP: the bridge listens on ``listen_host:port_base + id``,
+    127.0.0.1 unless ``swarm-sim --listen`` says otherwise; a runtime on this machine sends
+    there, or to loopback when the bridge listens on every interface), ``can`` (each robot
+    its own ``udp_multicast`` bus ``group:port_base + id``; both sides join it) or
+    ``template``: a CAN address with ``{id}`` in it, the same for both sides (e.g.
+    ``can:socketcan:vcan{id}``).
     """
 
     kind: str
     port_base: int | None = None
     group: str = CAN_UDP_GROUP
     template: str | None = None
+    listen_host: str = SIL_HOST
+
+    @property
+    def connect_host(self) -> str:
+        """Where a runtime on this machine sends: the listen address (loopback for a wildcard)."""
+        return WILDCARD_HOSTS.get(self.listen_host, self.listen_host)
 
     @property
     def scheme(self) -> str:
@@ -53,7 +84,8 @@ class LinkPlan:
         if self.kind == "template":
             assert self.template is not None
             return self.template.format(id=robot_id)
-        return sil_firmware_address(self.kind, robot_id, side, port_base=self.port_base, group=self.group)
+        host = self.listen_host if side == "bridge" else self.connect_host
+        return sil_firmware_address(self.kind, robot_id, side, port_base=self.port_base, group=self.group, host=host)
 
     def ports(self, n_robots: int) -> list[int]:
         """The UDP ports robots 1..n use (empty for a template)."""
@@ -66,14 +98,22 @@ class LinkPlan:
             return f"{self.template} (one bus per robot)"
         if self.kind == "can":
             return f"can:udp_multicast:{self.group}:{self.port_base + 1}.. (one bus per robot)"
-        return f"mavlink udp {SIL_HOST}:{self.port_base + 1}.."
+        return f"mavlink udp {self.listen_host}:{self.port_base + 1}.."
 
 
-def link_plan(link: str, port_base: int | None = None, n_robots: int = 1) -> LinkPlan:
-    """The :class:`LinkPlan` of a ``--link`` value: ``mavlink``, ``can`` or a CAN template with ``{id}``."""
+def link_plan(link: str, port_base: int | None = None, n_robots: int = 1, listen_host: str = SIL_HOST) -> LinkPlan:
+    """The :class:`LinkPlan` of a ``--link`` value: ``mavlink``, ``can`` or a CAN template with ``{id}``.
+
+    ``listen_host`` (``--listen``): where a MAVLink bridge listens; checked to be this machine's.
+    """
     text = link.strip()
+    if listen_host != SIL_HOST and text != "mavlink":
+        raise ConfigError(f"--listen applies to --link mavlink; a CAN bus ({text}) is a multicast group or an "
+                          "interface that every machine on it shares, nothing to listen on")
     if text in ("mavlink", "can"):
         base = SIL_PORT_BASE[text] if port_base is None else port_base
+        if text == "mavlink" and listen_host != SIL_HOST:
+            return LinkPlan(text, check_port_base(base, n_robots), listen_host=check_listen_host(listen_host))
         return LinkPlan(text, check_port_base(base, n_robots))
     if text.startswith("can:") and "{id}" in text:
         try:
@@ -102,7 +142,8 @@ class BridgeConfig:
     their own (hardware style), the bridge relays nothing; real time only, and the fault
     profile's message faults cannot apply.  ``record``: record every robot's link, one file
     per robot (:func:`runtime.recording.robot_recording_path`: ``sil.tlog`` ->
-    ``sil.robot1.tlog``, ...), for ``swarm-replay``.
+    ``sil.robot1.tlog``, ...), for ``swarm-replay``.  ``listen_host``: where a MAVLink bridge's
+    robot links listen (``swarm-sim --listen``; default 127.0.0.1, this machine only).
     """
 
     task: str
@@ -124,13 +165,14 @@ class BridgeConfig:
     heartbeat_period_s: float = HEARTBEAT_PERIOD_S
     relay: bool = True
     record: Path | None = None
+    listen_host: str = SIL_HOST
 
     def __post_init__(self) -> None:
         top = min(MAX_ROBOTS, MAX_ROBOT_ID)
         if isinstance(self.n_robots, bool) or not isinstance(self.n_robots, int) or not MIN_ROBOTS <= self.n_robots <= top:
             raise ConfigError(f"the twin runs {MIN_ROBOTS}..{top} robots; got {self.n_robots!r}")
         get_task(self.task).validate_robot_count(self.n_robots)
-        link_plan(self.link, self.port_base, self.n_robots)
+        link_plan(self.link, self.port_base, self.n_robots, self.listen_host)
         if isinstance(self.max_steps, bool) or not isinstance(self.max_steps, int) or self.max_steps < 1:
             raise ConfigError(f"max_steps must be an integer >= 1; got {self.max_steps!r}")
         for name in ("firmware_timeout_s", "answer_timeout_s"):
@@ -156,7 +198,7 @@ class BridgeConfig:
 
     @property
     def plan(self) -> LinkPlan:
-        return link_plan(self.link, self.port_base, self.n_robots)
+        return link_plan(self.link, self.port_base, self.n_robots, self.listen_host)
 
     @property
     def env_seed(self) -> int:

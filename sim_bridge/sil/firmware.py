@@ -30,9 +30,14 @@ from runtime.identity import InstanceWatch
 from runtime.links import Link, LinkError
 from runtime.messages import Heartbeat, Record, RobotStatus, Role, SensorFrame, WheelCommand
 
-__all__ = ["FirmwareEmulator", "FirmwareSet", "CommandSnap"]
+__all__ = ["FirmwareEmulator", "FirmwareSet", "CommandSnap", "SHUTDOWN_REPEATS"]
 
 log = logging.getLogger(__name__)
+
+#: The episode-over Heartbeat (status SHUTDOWN) goes to each robot this many times, this far apart:
+#: one lost datagram must not leave a runtime running; a runtime acts on the first it hears.
+SHUTDOWN_REPEATS = 3
+SHUTDOWN_GAP_S = 0.02
 
 #: how close (relative) a commanded velocity must be to an action-table row to be that row:
 #: above float32 rounding (6e-8) and CAN's 0.1 mm/s on 40 mm/s (2.5e-3 would be too loose
@@ -122,6 +127,15 @@ class FirmwareEmulator:
     def send_marker(self, t: int) -> bool:
         """Send the lockstep round marker (:meth:`marker`)."""
         return self.send(self.marker(t))
+
+    def send_shutdown(self, seq: int) -> bool:
+        """Say that this firmware goes away for good (the episode is over): its runtime stops and exits.
+
+        A firmware Heartbeat with status SHUTDOWN (MAVLink: MAV_STATE_POWEROFF, disarmed);
+        ``docs/protocol.md`` section 6.
+        """
+        self.status = RobotStatus.SHUTDOWN
+        return self.send(Heartbeat(robot_id=self.robot_id, seq=seq, role=Role.FIRMWARE, status=RobotStatus.SHUTDOWN))
 
     def marker(self, t: int) -> Heartbeat:
         """The lockstep round marker: "every neighbour state of tick t has been relayed, act now"."""
@@ -275,6 +289,19 @@ class FirmwareSet:
                 continue
             for record in records:
                 on_record(k, record)
+
+    def announce_shutdown(self, robots: Iterable[int], seq: int = 0) -> None:
+        """Tell the runtimes of twin robots ``robots`` (indices) that the episode is over (:meth:`FirmwareEmulator.send_shutdown`).
+
+        Sent :data:`SHUTDOWN_REPEATS` times, :data:`SHUTDOWN_GAP_S` apart; a failure is counted, never raised.
+        """
+        chosen = [self.robots[k] for k in robots]
+        for repeat in range(SHUTDOWN_REPEATS):
+            if repeat:
+                time.sleep(SHUTDOWN_GAP_S)
+            for robot in chosen:
+                with contextlib.suppress(Exception):  # a link closed under us: nothing left to tell
+                    robot.send_shutdown(seq)
 
     def close(self) -> None:
         for robot in self.robots:

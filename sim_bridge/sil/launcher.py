@@ -117,6 +117,9 @@ class SilConfig:
     record: Path | None = None  # the bridge records each robot's link (runtime.recording; one file per robot)
     live_view: str | None = None  # the bridge serves its live top view at HOST:PORT (sim_bridge.sil.live_view)
     mcap: Path | None = None  # the bridge records the run as MCAP (sim_bridge.sil.mcap_log)
+    listen_host: str = SIL_HOST  # where the bridge's MAVLink robot links listen (swarm-sim --listen)
+    gcs: tuple[str, ...] = ()  # the bridge's ground-station feeds (sim_bridge.sil.ground_station)
+    origin: str | None = None  # LAT,LON of the world origin on the ground station's map (with gcs)
 
     def bridge_config(self, signing_key: bytes | None = None) -> BridgeConfig:
         return BridgeConfig(
@@ -124,7 +127,7 @@ class SilConfig:
             lockstep=self.lockstep, faults=self.faults, seed=self.seed, max_steps=self.steps,
             stop_when_settled=self.stop_when_settled, answer_timeout_s=self.answer_timeout_s,
             join_timeout_s=self.join_timeout_s, signing_key=signing_key, cut_links=self.cut_links,
-            relay=self.neighbour_link is None,
+            relay=self.neighbour_link is None, listen_host=self.listen_host,
         )
 
     @property
@@ -189,10 +192,11 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
 def _probe_links(plan: LinkPlan, n: int) -> None:
     """Open (and close) what the bridge will open, so a missing link or a busy port fails now."""
     if plan.scheme == "mavlink":
+        family = socket.AF_INET6 if ":" in plan.listen_host else socket.AF_INET
         for port in plan.ports(n):
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            with socket.socket(family, socket.SOCK_DGRAM) as sock:
                 try:
-                    sock.bind((SIL_HOST, port))
+                    sock.bind((plan.listen_host, port))
                 except OSError as exc:
                     raise LinkError(
                         f"UDP port {port} (robot {port - plan.port_base}'s firmware link) is already in use "
@@ -339,6 +343,12 @@ class SilRun:
         for robot_id, tick in cfg.cut_links:
             argv += ["--cut-link", f"{robot_id}@{tick}"]
         argv += bridge_view_argv(cfg.live_view, cfg.mcap)
+        if cfg.listen_host != SIL_HOST:
+            argv += ["--listen", cfg.listen_host]
+        for address in cfg.gcs:
+            argv += ["--gcs", address]
+        if cfg.origin is not None:
+            argv += ["--origin", cfg.origin]
         self._bridge = self._children.spawn("bridge", None, argv, self.work_dir / "bridge.log")
 
     def _wait_ready(self) -> None:
@@ -485,9 +495,16 @@ class SilRun:
                     self.stop()
                     raise SilError(f"the bridge crashed: {what}")
                 continue
+            if code == 0 and self._episode_ended():
+                continue  # it left on the bridge's episode-over heartbeat (docs/protocol.md section 6)
             self._crashed.append(what)
             self._event(child.robot_id, f"crashed at tick {self._tick} (exit {code})")
             log.error("%s", what)
+
+    def _episode_ended(self) -> bool:
+        """Whether the bridge has written its "end" line (it tells the runtimes to exit only after it)."""
+        assert self.work_dir is not None
+        return any(line.get("event") == "end" for line in read_jsonl(self.work_dir / "ticks.jsonl"))
 
     def _report(self) -> SilReport:
         assert self.work_dir is not None and self._bridge is not None

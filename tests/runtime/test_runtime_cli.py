@@ -67,7 +67,7 @@ def _refusals(model: Path, foreign: Path, busy_port: int, key: Path) -> dict[str
         "robot id 251": (["--robot-id", "251", *m], "1..250"),
         "robot id not a number": (["--robot-id", "three", *m], "invalid int value"),
         "unknown scheme": (["--robot-id", "3", *m, "--firmware-link", "zigbee:pan0"], "known schemes: can, mavlink"),
-        "bad mavlink form": (["--robot-id", "3", *m, "--firmware-link", "mavlink:tcp:1.2.3.4:5"], "valid forms"),
+        "bad mavlink form": (["--robot-id", "3", *m, "--firmware-link", "mavlink:quic:1.2.3.4:5"], "valid forms"),  # tcp is a form (mavlink_tcp)
         "port in use": (["--robot-id", "3", *m, "--firmware-link", f"mavlink:udpin:127.0.0.1:{busy_port}"], "already in use"),
         "no such CAN interface": (["--robot-id", "3", *m, "--firmware-link", "can:socketcan:nosuchcan9"], "can:socketcan:nosuchcan9"),
         "model for another contract": (["--robot-id", "3", "--model", str(foreign)], "fields that differ from this runtime's: tau_s"),
