@@ -56,6 +56,8 @@ __all__ = ["PolicyExportWrapper", "export_onnx", "ParityReport", "check_parity",
 log = logging.getLogger(__name__)
 
 DEFAULT_OPSET = 17
+#: what swarm-export writes: an ONNX model, or a folder of C99 sources (export.c99)
+EXPORT_TARGETS = ("onnx", "c99")
 MAX_ABS_DIFF = 1e-5
 ARGMAX_GAP = 1e-4
 
@@ -250,15 +252,29 @@ def main(argv: list[str] | None = None) -> int:
     parser = command_parser(
         "swarm-export", "Export a trained model.pt to a self-describing ONNX policy and check parity with torch.",
     )
-    parser.add_argument("model", type=Path, help="model.pt written by swarm-train")
-    parser.add_argument("-o", "--output", type=Path, default=None, help="output .onnx (default: beside the model)")
+    parser.add_argument("model", type=Path, help="model.pt written by swarm-train (--target c99 also takes an exported .onnx)")
+    parser.add_argument("-o", "--output", type=Path, default=None,
+                        help="output .onnx, or the folder for --target c99 (default: beside the model)")
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
     parser.add_argument("--check", action="store_true", help="only check an existing export against the model (no writing)")
     parser.add_argument("--windows", type=int, default=12000, help="parity windows (>= 10000 recommended)")
     parser.add_argument("--signing-key", type=Path, metavar="FILE",
                         help="the swarm key (as swarm-runtime --signing-key): also sign the model with it")
+    parser.add_argument("--target", choices=EXPORT_TARGETS, default="onnx",
+                        help="onnx: one .onnx file (default); c99: a folder of dependency-free C99 for a "
+                             "microcontroller, built and checked here (docs/c99_export.md)")
+    parser.add_argument("--quantize", choices=("none", "int8"), default="none",
+                        help="--target c99: int8 weights, one scale per output channel (default none: float32)")
+    parser.add_argument("--force", action="store_true",
+                        help="--target c99: write into an output folder that holds other files (they are left alone)")
     args = parser.parse_args(argv)
     setup_logging(args, default=logging.WARNING)
+    if args.target == "c99":
+        from export.c99.exporter import c99_main
+
+        return c99_main(args)
+    if args.quantize != "none" or args.force:
+        raise ConfigError("--quantize and --force apply to --target c99 only")
     if not 7 <= args.opset <= 21:
         raise ConfigError(f"--opset must be between 7 and 21; got {args.opset}")
     key = None
