@@ -71,6 +71,8 @@ and can:virtual) must be signed (--signing-key) unless --insecure is given (warn
 model integrity: a model exported by swarm-export carries its own SHA-256 (checked on load);
 --model-sha256 pins the file's digest (swarm-export prints it); with --signing-key a model
 signed by swarm-export --signing-key must verify (an unsigned one loads with a warning).
+A C policy folder (--model DIR) carries a sealed manifest; --model-sha256 pins its
+libswarm_policy.so (docs/c99_export.md).
 
 exit codes: 0 clean stop (SIGINT/SIGTERM/--max-ticks; stop sent first), 2 refused input
 (bad argument, link cannot be opened, model refused, unsigned non-local link), 3 another
@@ -84,8 +86,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--robot-id", type=int, required=True, metavar="N", help=f"this robot's id, 1..{MAX_ROBOT_ID}")
     which = p.add_mutually_exclusive_group()
     which.add_argument("--task", default=None, help="use the policy shipped for this task (default: dispersion)")
-    which.add_argument("--model", default=None, metavar="FILE.onnx|rule:TASK",
-                       help="an ONNX policy written by swarm-export, or a rule policy: " + ", ".join(rule_names()))
+    which.add_argument("--model", default=None, metavar="FILE.onnx|DIR|rule:TASK",
+                       help="an ONNX policy written by swarm-export, a folder written by swarm-export --target c99 "
+                            "(runs its compiled C), or a rule policy: " + ", ".join(rule_names()))
     p.add_argument("--firmware-link", metavar="ADDR", help="link to this robot's firmware (or the SIL bridge); see below")
     p.add_argument("--neighbour-link", metavar="ADDR", help="link to the other robots (default: through the firmware link)")
     p.add_argument("--link", choices=LINK_KINDS, default=None,
@@ -161,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     from runtime.loop import RobotRuntime, RuntimeConfig
     from runtime.model_integrity import parse_sha256
     from runtime.policy import load_policy_for
+    from runtime.policy_c_manifest import is_c_policy_folder
 
     links: list[Any] = []
     log_file: TextIO | None = None
@@ -177,7 +181,12 @@ def main(argv: list[str] | None = None) -> int:
         key = load_signing_key(None, args.signing_key) if args.signing_key is not None else None
         # the model first: a refused model must not leave a port bound, even briefly
         task = args.task or ("dispersion" if args.model is None else None)
-        policy = load_policy_for(task, args.model, config.contract, expected_sha256=pinned, swarm_key=key)
+        if is_c_policy_folder(args.model):  # a folder written by swarm-export --target c99
+            from runtime.policy_c import CPolicy
+
+            policy = CPolicy(args.model, config.contract, expected_sha256=pinned, swarm_key=key)
+        else:
+            policy = load_policy_for(task, args.model, config.contract, expected_sha256=pinned, swarm_key=key)
         frame = {"velocity_frame": args.mavlink_frame} if args.mavlink_frame is not None else {}
         links.append(_open(firmware_address, args.robot_id, "runtime", args.signing_key, **frame))
         if neighbour_address is not None:

@@ -99,7 +99,7 @@ class SilConfig:
     steps: int = 200
     seed: int = 0
     lockstep: bool = False
-    model: Path | str | None = None  # an ONNX file, a rule: name, or None (the shipped policy)
+    model: Path | str | None = None  # an ONNX file, a C export folder, a rule: name, or None (the shipped policy)
     port_base: int | None = None
     signing_key_file: Path | None = None
     kill: tuple[tuple[int, int], ...] = ()
@@ -153,6 +153,7 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
     """Every check that can fail before a process starts (see the module docstring)."""
     from runtime.keys import load_signing_key
     from runtime.policy import OnnxPolicy, shipped_model_path
+    from runtime.policy_c import CPolicy
     from runtime.rules import is_rule_spec, load_rule
 
     if isinstance(config.steps, bool) or not isinstance(config.steps, int) or config.steps < 1:
@@ -173,7 +174,8 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
         policy = load_rule(model, contract)  # refuses an unknown rule or a bad parameter
     else:
         model = Path(config.model) if config.model is not None else shipped_model_path(config.task)
-        policy = OnnxPolicy(model, contract)  # refuses a model built for another contract
+        # refuses a model built for another contract; a folder is a C export (swarm-export --target c99)
+        policy = CPolicy(model, contract) if model.is_dir() else OnnxPolicy(model, contract)
     if policy.task and policy.task != config.task:
         log.warning("model %s was exported for task %r; running it on %r", model, policy.task, config.task)
     _probe_links(plan, n)
