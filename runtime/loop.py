@@ -366,7 +366,7 @@ class RobotRuntime:
                 self.stats.heartbeats += 1
                 if record.role is Role.BRIDGE:
                     self._trigger.on_bridge_heartbeat(record, now, from_link)
-                elif self._is_firmware_shutdown(record, from_link):
+                elif from_link == "firmware" and is_firmware_shutdown(record, self.config.robot_id):
                     self._on_firmware_shutdown(now)
                 elif is_other_instance(record, self.config.robot_id, self.instance):
                     self._on_duplicate(record, now)
@@ -474,20 +474,13 @@ class RobotRuntime:
         self._latest = arrival
         self._trigger.on_frame(arrival)
 
-    def _is_firmware_shutdown(self, heartbeat: Heartbeat, from_link: str) -> bool:
-        """My own firmware, on my firmware link, says it goes away for good (SIL: the episode is over)."""
-        return (heartbeat.role is Role.FIRMWARE and heartbeat.status is RobotStatus.SHUTDOWN
-                and heartbeat.robot_id == self.config.robot_id and from_link == "firmware")
-
     def _on_firmware_shutdown(self, now: float) -> None:
-        """End the loop as a clean stop does (one stop, links closed; the CLI exits 0): nobody is left to drive."""
-        if self.firmware_shut_down:
-            return
-        self.firmware_shut_down = True
-        self.log.info("robot %d: the firmware shuts down (the SIL bridge: its episode is over); stopping",
-                      self.config.robot_id)
-        self._tick_log.write({"event": "firmware_shutdown"}, now)
-        self.request_stop()
+        """My firmware goes away (SIL: the episode is over): end the loop as a clean stop does (the CLI exits 0)."""
+        if not self.firmware_shut_down:
+            self.firmware_shut_down = True
+            self.log.info("robot %d: the firmware shuts down (SIL: the episode is over); stopping", self.config.robot_id)
+            self._tick_log.write({"event": "firmware_shutdown"}, now)
+            self.request_stop()
 
     def _on_duplicate(self, heartbeat: Heartbeat, now: float) -> None:
         """Another runtime speaks for our robot id: stop the robot and end the loop (the CLI exits with code 3)."""
@@ -598,6 +591,11 @@ class RobotRuntime:
         self._next_heartbeat_s += self.config.heartbeat_period_s
         if self._next_heartbeat_s <= now:
             self._next_heartbeat_s = now + self.config.heartbeat_period_s
+
+
+def is_firmware_shutdown(heartbeat: Heartbeat, robot_id: int) -> bool:
+    """Whether ``heartbeat`` is robot ``robot_id``'s firmware saying it goes away for good (docs/protocol.md 6)."""
+    return heartbeat.role is Role.FIRMWARE and heartbeat.status is RobotStatus.SHUTDOWN and heartbeat.robot_id == robot_id
 
 
 def _make_trigger(config: RuntimeConfig, actions: TickActions, neighbours: NeighbourTable, stats: RuntimeStats,

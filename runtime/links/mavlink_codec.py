@@ -2,8 +2,10 @@
 
 :class:`MavlinkCodec` turns a record into the bytes of one datagram (one or more MAVLink 2
 frames) and received bytes back into records.  It decides, for its :class:`Role` and
-robot, what it sends and what it delivers; the mechanics are three pieces beside it:
+robot, what it sends and what it delivers; the mechanics are four pieces beside it:
 
+* :mod:`~runtime.links.mavlink_encoder` -- records -> numbered, signed frames (component per
+  record, NeighbourState templates packed once per process);
 * :mod:`~runtime.links.mavlink_framer` -- bytes -> whole frames, resynchronising on junk;
   the CRC (with the message's CRC_EXTRA) is checked there, once, and the payload is then
   unpacked without checking it again;
@@ -11,9 +13,7 @@ robot, what it sends and what it delivers; the mechanics are three pieces beside
 * :mod:`~runtime.links.mavlink_mapping` -- records <-> messages, units and signs.
 
 Signing is :mod:`~runtime.links.mavlink_signing`.  ``docs/protocol_mavlink.md`` is the
-specification.  A NeighbourState's frame is packed once per process (:class:`FrameTemplates`)
-and only its header seq, CRC and signature are redone by each link that sends it: a bridge
-relays every state to up to n - 1 runtimes, each link with its own sequence and signing.  MAVLink 2 is pinned by construction: the generated dialect module
+specification.  MAVLink 2 is pinned by construction: the generated dialect module
 (:mod:`runtime.links.dialect.swarm`, wire protocol 2.0) is used directly, never through
 ``mavutil`` or the ``MAVLINK20``/``MAVLINK_DIALECT`` environment variables.
 
@@ -27,8 +27,6 @@ only if this end's role takes it and it is addressed here.
 from __future__ import annotations
 
 import logging
-import struct
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,15 +37,8 @@ from runtime.errors import ConfigError
 from runtime.links.base import MalformedFrame, RejectedFrame
 from runtime.links.dialect import swarm as dialect
 from runtime.links.mavlink_assembly import PART_MESSAGE_IDS, SensorFrameAssembler
-from runtime.links.mavlink_framer import (
-    CRC_LEN,
-    MAGIC_V2,
-    MavlinkFramer,
-    ParseLimitExceeded,
-    frame_crc,
-    message_id,
-    parse_message,
-)
+from runtime.links.mavlink_encoder import FrameTemplates, MavlinkEncoder, process_frame_templates
+from runtime.links.mavlink_framer import MAGIC_V2, MavlinkFramer, ParseLimitExceeded, message_id, parse_message
 from runtime.links.mavlink_mapping import (
     COMPONENT_FIRMWARE,
     COMPONENT_NEIGHBOUR,
@@ -132,70 +123,6 @@ class CodecCounters:
 
 Decoded = Record | MalformedFrame | RejectedFrame | SequenceGap
 
-_NEIGHBOUR_CRC_EXTRA = dialect.MAVLink_swarm_neighbour_state_message.crc_extra
-_SEQ_BYTE = 4  # offset of the header seq in a MAVLink 2 frame
-_POSE_BYTES = struct.Struct("<3d")
-
-
-class FrameTemplates:
-    """NeighbourState frames packed once, for every link of the process that sends the same state.
-
-    A bridge relays each robot's NeighbourState to up to n - 1 runtimes, each on its own link:
-    n(n - 1) sends a tick.  The frame is the same on every link but for the header seq, the
-    CRC and (signed) the signature, so the state is mapped and packed once (header seq 0,
-    unsigned) and each link patches in its own seq and redoes the CRC, or signs: the bytes
-    on the wire are exactly those of packing it from scratch.  Keyed by a scope (the contract
-    and the sending component, :meth:`scope`) and the record itself (records are frozen and
-    compare by value; the pose's own bytes too, since -0.0 == 0.0 but packs to other bytes);
-    at most ``capacity`` templates, the oldest out first.  Thread-safe.
-    """
-
-    def __init__(self, capacity: int = 4096) -> None:
-        if capacity < 1:
-            raise ConfigError(f"capacity must be at least 1; got {capacity!r}")
-        self.capacity = capacity
-        self.hits = 0
-        self.misses = 0
-        self._frames: dict[tuple[int, NeighbourState, bytes], bytes] = {}
-        self._scopes: dict[tuple[Contract, int], int] = {}
-        self._lock = threading.Lock()
-
-    def scope(self, contract: Contract, component_id: int) -> int:
-        """A small key for what, besides the record, decides a frame's bytes (the contract's units, the sender)."""
-        with self._lock:
-            return self._scopes.setdefault((contract, component_id), len(self._scopes))
-
-    @staticmethod
-    def _key(scope: int, state: NeighbourState) -> tuple[int, NeighbourState, bytes]:
-        return scope, state, _POSE_BYTES.pack(*state.pose)
-
-    def get(self, scope: int, state: NeighbourState) -> bytes | None:
-        key = self._key(scope, state)
-        with self._lock:
-            frame = self._frames.get(key)
-            if frame is None:
-                self.misses += 1
-            else:
-                self.hits += 1
-            return frame
-
-    def put(self, scope: int, state: NeighbourState, frame: bytes) -> None:
-        key = self._key(scope, state)
-        with self._lock:
-            if len(self._frames) >= self.capacity:
-                self._frames.pop(next(iter(self._frames)))
-            self._frames[key] = frame
-
-    def __len__(self) -> int:
-        return len(self._frames)
-
-
-_PROCESS_FRAME_TEMPLATES = FrameTemplates()
-
-
-def process_frame_templates() -> FrameTemplates:
-    """The :class:`FrameTemplates` every codec of this process shares unless given its own."""
-    return _PROCESS_FRAME_TEMPLATES
 
 
 def _parse_role(value: Role | str) -> Role:
@@ -277,11 +204,9 @@ class MavlinkCodec:
             self.signing_link_id = self._guard.claim_link_id(signing.link_id)
             self._signer = FrameSigner(signing, clock, self._guard, self.signing_link_id)
             self._verifier = FrameVerifier(signing, clock, self._guard, self.signing_link_id)
-        # packs every frame (its srcSystem and seq are set per frame)
-        self._packer = dialect.MAVLink(None, srcSystem=robot_id or 0, srcComponent=self.component_id)
-        self._tx_seq: dict[tuple[int, int], int] = {}  # (system id, component id) -> next header seq
-        self._templates = frame_templates if frame_templates is not None else process_frame_templates()
-        self._template_scope = self._templates.scope(contract, self.component_id)
+        templates = frame_templates if frame_templates is not None else process_frame_templates()
+        self.encoder = MavlinkEncoder(self.role, robot_id, self.component_id, self.mapper, contract, self._signer,
+                                      templates)
         self._rx_seq: dict[tuple[int, int], int] = {}
         #: (system id, component id) of the first frame of the last :meth:`feed` that passed
         #: CRC and signature and comes from the peer this end answers (:meth:`answers_to`);
@@ -299,79 +224,18 @@ class MavlinkCodec:
 
     def encode_frames(self, record: Record) -> list[bytes]:
         """The frames of one record, in sending order (what :meth:`encode` joins); raises as it does."""
-        sysid = record.robot_id
-        if self.robot_id is not None and self.role is not Role.BRIDGE and sysid != self.robot_id:
-            raise MessageError(
-                f"this {self.role.label} link speaks for robot {self.robot_id}; "
-                f"{type(record).__name__} is for robot {sysid}"
-            )
-        if isinstance(record, NeighbourState):
-            return [self._neighbour_frame(record, sysid)]
-        component = self._component_of(record)
-        return [self._frame(msg, sysid, component) for msg in self.mapper.messages(record)]
-
-    def _component_of(self, record: Record) -> int:
-        """The component a record goes out as: a bridge speaks for the firmware it plays as the firmware."""
-        if self.role is Role.BRIDGE and (
-            isinstance(record, SensorFrame) or (isinstance(record, Heartbeat) and record.role is Role.FIRMWARE)
-        ):
-            return COMPONENT_FIRMWARE
-        return self.component_id
-
-    def _neighbour_frame(self, state: NeighbourState, sysid: int) -> bytes:
-        """A NeighbourState's frame from its template (:class:`FrameTemplates`): this link's seq, CRC, signature."""
-        template = self._templates.get(self._template_scope, state)
-        if template is None:
-            (msg,) = self.mapper.messages(state)
-            template = self._pack(msg, sysid, 0, self.component_id)
-            self._templates.put(self._template_scope, state, template)
-        frame = bytearray(template)
-        stream = (sysid, self.component_id)
-        frame[_SEQ_BYTE] = self._tx_seq.get(stream, 0)
-        self._tx_seq[stream] = (frame[_SEQ_BYTE] + 1) % 256
-        if self._signer is not None:
-            return self._signer.sign(frame, _NEIGHBOUR_CRC_EXTRA)  # sets the SIGNED flag and redoes the CRC
-        frame[-CRC_LEN:] = frame_crc(frame[1:-CRC_LEN], _NEIGHBOUR_CRC_EXTRA).to_bytes(CRC_LEN, "little")
-        return bytes(frame)
+        return self.encoder.encode_frames(record)
 
     def quantise(self, record: Record) -> Record:
         """``record`` exactly as a receiver decodes it: see :meth:`MavlinkMapper.quantise`."""
         return self.mapper.quantise(record)
 
     def encode_message(self, msg: Any, system_id: int | None = None, component_id: int | None = None) -> bytes:
-        """One frame for any message of the swarm dialect, with this link's ids, seq and signing.
-
-        ``system_id`` / ``component_id`` default to this end's; a bridge sends a robot's
-        telemetry (GLOBAL_POSITION_INT, STATUSTEXT) as that robot's firmware (component 1).
-        """
-        sysid = self.robot_id if system_id is None else system_id
-        if sysid is None or not 1 <= sysid <= 255:
-            raise MessageError(f"encode_message needs a system id in 1..255; got {sysid!r}")
-        component = self.component_id if component_id is None else component_id
-        if not 0 <= component <= 255:
-            raise MessageError(f"encode_message needs a component id in 0..255; got {component!r}")
-        return self._frame(msg, sysid, component)
+        """One frame for any dialect message with this end's ids, seq and signing (:meth:`MavlinkEncoder.encode_message`)."""
+        return self.encoder.encode_message(msg, system_id, component_id)
 
     def _frame(self, msg: Any, sysid: int, component: int | None = None) -> bytes:
-        component = self.component_id if component is None else component
-        stream = (sysid, component)
-        seq = self._tx_seq.get(stream, 0)
-        frame = self._pack(msg, sysid, seq, component)
-        self._tx_seq[stream] = (seq + 1) % 256
-        if self._signer is not None:
-            frame = self._signer.sign(frame, msg.crc_extra)
-        return frame
-
-    def _pack(self, msg: Any, sysid: int, seq: int, component: int) -> bytes:
-        """One unsigned frame of ``msg`` from ``sysid`` and ``component`` with header seq ``seq``."""
-        packer = self._packer
-        packer.srcSystem = sysid
-        packer.srcComponent = component
-        packer.seq = seq
-        try:
-            return msg.pack(packer)
-        except (struct.error, OverflowError, TypeError, ValueError) as exc:
-            raise MessageError(f"{msg.get_type()} cannot be packed: {exc}") from None
+        return self.encoder.frame(msg, sysid, component)
 
     # ---- peers -----------------------------------------------------------------------------
     def answers_to(self, system_id: int, component_id: int) -> bool:

@@ -125,10 +125,8 @@ class Bridge:
         return open_link(address, role="bridge", signing_key=self.config.signing_key, accept=from_robot)
 
     def close(self) -> None:
-        if self._started:  # the episode is over: the runtimes stop and exit (docs/protocol.md section 6)
-            reached = [k for k in range(len(self._robots)) if self._tick < self._cut_at.get(k, self._tick + 1)]
-            self._robots.announce_shutdown(reached)  # not over a cut link: it carries nothing
-            self._started = False
+        if self._started:  # the episode is over: each runtime stops and exits (docs/protocol.md section 6)
+            self._robots.announce_shutdown(cut={k for k, at in self._cut_at.items() if self._tick >= at})
         self._robots.close()
         if self.env is not None:
             with contextlib.suppress(Exception):

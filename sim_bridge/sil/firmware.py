@@ -290,12 +290,15 @@ class FirmwareSet:
             for record in records:
                 on_record(k, record)
 
-    def announce_shutdown(self, robots: Iterable[int], seq: int = 0) -> None:
-        """Tell the runtimes of twin robots ``robots`` (indices) that the episode is over (:meth:`FirmwareEmulator.send_shutdown`).
+    def announce_shutdown(self, cut: Iterable[int] = (), seq: int = 0) -> None:
+        """Tell every runtime that the episode is over (:meth:`FirmwareEmulator.send_shutdown`), but over ``cut`` links.
 
-        Sent :data:`SHUTDOWN_REPEATS` times, :data:`SHUTDOWN_GAP_S` apart; a failure is counted, never raised.
+        ``cut``: twin robot indices whose link carries nothing (fault injection).  Sent
+        :data:`SHUTDOWN_REPEATS` times, :data:`SHUTDOWN_GAP_S` apart; a failure is counted, never
+        raised.  After :meth:`close` there is nobody left to tell.
         """
-        chosen = [self.robots[k] for k in robots]
+        skipped = set(cut)
+        chosen = [robot for k, robot in enumerate(self.robots) if k not in skipped]
         for repeat in range(SHUTDOWN_REPEATS):
             if repeat:
                 time.sleep(SHUTDOWN_GAP_S)
