@@ -119,3 +119,10 @@ def test_stock_pymavlink_talks_to_both_ends():
             assert got == Heartbeat(ROBOT, 0, Role.FIRMWARE), "an autopilot's heartbeat: firmware, no counter"
     finally:
         server.close()
+
+
+def test_a_tcp_address_is_local_on_loopback_only():
+    from runtime.links.locality import is_local_address
+
+    assert is_local_address("mavlink:tcp:127.0.0.1:5760") and is_local_address("mavlink:tcpin:[::1]:5760")
+    assert not is_local_address("mavlink:tcpin:0.0.0.0:5760") and not is_local_address("mavlink:tcp:192.168.1.7:5760")
