@@ -105,6 +105,7 @@ class C99Result:
     features: FeatureEquality | None
     footprint: Footprint
     library_sha256: str | None
+    network: LstmQNetworkWeights | QuantizedNetwork  # what the C computes (int8: QuantizedNetwork.dequantized())
 
     @property
     def ok(self) -> bool:
@@ -285,7 +286,8 @@ def export_c99(source_path: Path, folder: Path, options: C99Options = C99Options
     }
     sealed = seal_manifest(manifest, options.swarm_key)
     atomic_write_bytes(folder / MANIFEST_NAME, (json.dumps(sealed, indent=1, sort_keys=True) + "\n").encode())
-    return C99Result(folder, sealed, parity, features, footprint, library_record["sha256"] if library_record else None)
+    return C99Result(folder, sealed, parity, features, footprint, library_record["sha256"] if library_record else None,
+                     network)
 
 
 def check_c99(source_path: Path, folder: Path, options: C99Options = C99Options(),
@@ -301,7 +303,7 @@ def check_c99(source_path: Path, folder: Path, options: C99Options = C99Options(
         parity, features = _check_library(policy.library, network, source, options)
         footprint = _footprint(folder, network, int(policy.metadata["weights"]["bytes"]), find_host_compiler(), options)
     return C99Result(folder, policy.metadata, parity, features, footprint,
-                     file_sha256((folder / LIBRARY_NAME).read_bytes()))
+                     file_sha256((folder / LIBRARY_NAME).read_bytes()), network)
 
 
 # ---- the command ----------------------------------------------------------------------------------------

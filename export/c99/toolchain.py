@@ -42,6 +42,9 @@ __all__ = [
     "compile_object",
     "M4FSize",
     "m4f_size",
+    "section_sizes",
+    "sum_sections",
+    "writable_bytes",
     "DecisionTiming",
     "time_decisions",
 ]
@@ -153,6 +156,12 @@ def sum_sections(sizes: dict[str, int], *prefixes: str) -> int:
     return sum(v for k, v in sizes.items() if any(k == p or k.startswith(p + ".") for p in prefixes))
 
 
+def writable_bytes(sizes: dict[str, int]) -> int:
+    """Bytes of .data and .bss sections: RAM a program writes (``.data.rel.ro``, const after relocation, is not)."""
+    return sum(v for k, v in sizes.items()
+               if (k in (".data", ".bss") or k.startswith((".data.", ".bss."))) and not k.startswith(".data.rel.ro"))
+
+
 def _deepest_stack(ci_file: Path, root: str) -> int | None:
     """The largest sum of frame sizes along a call chain from ``root`` in a -fcallgraph-info=su file."""
     if not ci_file.is_file():
@@ -218,7 +227,7 @@ def m4f_size(folder: Path) -> M4FSize | None:
         compiler=compiler_version(compiler),
         code_bytes=sum_sections(sizes, ".text"),
         const_bytes=sum_sections(sizes, ".rodata"),
-        data_bytes=sum_sections(sizes, ".data", ".bss"),
+        data_bytes=writable_bytes(sizes),
         stack_bytes=stack,
         linked_flash_bytes=linked,
     )
