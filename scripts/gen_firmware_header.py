@@ -93,6 +93,7 @@ def render() -> str:
     from runtime.links.dialect import swarm as d
     from runtime.links.mavlink_assembly import FLAG_POSE_VALID, PART_ATTITUDE, PART_POSITION
     from runtime import messages as m
+    from sim_bridge.sil.firmware import SHUTDOWN_REPEATS
 
     def ms_of(seconds: float) -> int:
         value = seconds * 1000.0
@@ -148,6 +149,7 @@ def render() -> str:
         f"#define SWARM_FIRMWARE_TIMEOUT_MS {ms_of(P.FIRMWARE_TIMEOUT_S)}",
         f"#define SWARM_HEARTBEAT_PERIOD_MS {ms_of(P.HEARTBEAT_PERIOD_S)}",
         f"#define SWARM_DUPLICATE_WINDOW_MS {ms_of(DUPLICATE_WINDOW_S)}",
+        f"#define SWARM_SHUTDOWN_REPEATS {SHUTDOWN_REPEATS}  /* sim_bridge/sil/firmware.py: the SHUTDOWN heartbeat, sent that often */",
         f"#define SWARM_MAVLINK_PEER_REPIN_SILENCE_MS {ms_of(P.MAVLINK_PEER_REPIN_SILENCE_S)}",
         f"#define SWARM_MAVLINK_MAX_DATAGRAM_BYTES {P.MAVLINK_MAX_DATAGRAM_BYTES}",
         f"#define SWARM_MAVLINK_MAX_FRAMES_PER_DATAGRAM {P.MAVLINK_MAX_FRAMES_PER_DATAGRAM}",

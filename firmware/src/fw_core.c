@@ -323,9 +323,14 @@ bool swarm_fw_take_test_command(swarm_fw_t *fw, uint32_t command, float param1)
 
 void swarm_fw_shutdown(swarm_fw_t *fw)
 {
+    /* the runtime stops and exits on the first SHUTDOWN heartbeat it hears: a lost one must not leave it running */
+    unsigned k;
     swarm_hal_set_wheels(fw->cfg.hal, 0.0f, 0.0f);
     fw->wheels_moving = false;
     fw->status = SWARM_STATUS_SHUTDOWN;
+    for (k = 0; k < SWARM_SHUTDOWN_REPEATS; k++) {
+        send_heartbeat(fw);
+    }
 }
 
 uint32_t swarm_fw_next_deadline_ms(const swarm_fw_t *fw)

@@ -123,6 +123,12 @@ def _sim_parser() -> argparse.ArgumentParser:
     p.add_argument("--tick-log", type=Path, metavar="FILE", help="JSON lines: ready, one per tick, end (for supervisors)")
     p.add_argument("--no-relay", action="store_true",
                    help="the runtimes have a neighbour link of their own: relay nothing (real time only)")
+    p.add_argument("--firmware", choices=("emulated", "external"), default="emulated",
+                   help="emulated (default): the bridge plays every robot's firmware; external: firmware processes "
+                        "(the C firmware's swarm-fw-standin --physics) get their robots' physics from the twin over "
+                        "the physics port and talk to the runtimes themselves (real time, no relay)")
+    p.add_argument("--physics-port", type=int, default=None, metavar="P",
+                   help="--firmware external: the physics port on 127.0.0.1 (default 14590)")
     from sim_bridge.sil.views import add_view_options
 
     add_view_options(p, animation=False)
@@ -158,7 +164,8 @@ def sim_main(argv: list[str] | None = None) -> int:
             lockstep=args.lockstep, faults=args.faults, seed=args.seed, max_steps=args.steps,
             stop_when_settled=not args.no_settle_stop, answer_timeout_s=args.answer_timeout_s,
             join_timeout_s=60.0 if args.join_timeout_s is None else args.join_timeout_s,
-            signing_key=key, cut_links=tuple(args.cut_link), relay=not args.no_relay, record=args.record,
+            signing_key=key, cut_links=tuple(args.cut_link), record=args.record,
+            relay=not args.no_relay and args.firmware == "emulated",
             listen_host=SIL_HOST if args.listen is None else args.listen,
         )
         require_signing([config.plan.bridge_address(k) for k in range(1, config.n_robots + 1)], signed=key is not None,
@@ -168,7 +175,14 @@ def sim_main(argv: list[str] | None = None) -> int:
                 tick_file = open(check_output_path(args.tick_log), "w", buffering=1, encoding="utf-8")
             except OSError as exc:
                 raise ConfigError(f"cannot write --tick-log {args.tick_log}: {exc.strerror or exc}") from None
-        bridge = Bridge(config).open()
+        if args.firmware == "external":  # sim_bridge.sil.external_firmware: the twin's physics only
+            from sim_bridge.sil.external_firmware import external_bridge
+            from sim_bridge.sil.physics_port import DEFAULT_PHYSICS_PORT
+
+            bridge = external_bridge(config, args.physics_port or DEFAULT_PHYSICS_PORT, record=args.record,
+                                     live_view=args.live_view, mcap=args.mcap, ground_stations=gcs_addresses).open()
+        else:
+            bridge = Bridge(config).open()
         try:
             live_url = attach_views(bridge.observers, run=config.describe(bridge.fault_profile.name),
                                     live_view=args.live_view, mcap=args.mcap)
@@ -266,6 +280,10 @@ def _sil_parser() -> argparse.ArgumentParser:
                         "instead of through the bridge's radio; real time, no message faults")
     p.add_argument("--insecure", action="store_true",
                    help="allow the bridge's unsigned links on an address other machines can reach (--listen; loud warning)")
+    p.add_argument("--firmware", choices=("emulated", "c"), default="emulated",
+                   help="emulated (default): the bridge plays every robot's firmware; c: the reference C firmware "
+                        "runs for each robot (built from firmware/ with the host C compiler), the twin only keeps the "
+                        "physics (real time, the runtimes on a neighbour link of their own)")
     p.add_argument("--timeout-s", type=float, default=None, metavar="S", help="wall-clock limit of the whole run")
     p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep every process's logs in DIR")
     from sim_bridge.sil.views import add_view_options
@@ -296,7 +314,7 @@ def sil_main(argv: list[str] | None = None) -> int:
             work_dir=args.logs, keep_logs=args.logs is not None, neighbour_link=args.neighbour_link,
             guard=args.guard == "on", live_view=live_view, mcap=args.mcap,
             listen_host=SIL_HOST if args.listen is None else args.listen, gcs=tuple(_ground_station(args)[0]),
-            origin=args.origin,
+            origin=args.origin, firmware=args.firmware,
         )
         if args.listen is not None:  # the bridge's own links: the same opt-in swarm-sim asks for
             listening = config.bridge_config().plan

@@ -51,6 +51,7 @@ from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_write_text, check_output_path
 from runtime.links import LinkError, open_link
 from runtime.protocol import SIL_HOST
+from sim_bridge.sil import c_firmware
 from sim_bridge.sil.config import BridgeConfig, LinkPlan
 from sim_bridge.sil.processes import GRACE_S, Child, ChildProcesses
 from sim_bridge.sil.views import bridge_view_argv
@@ -120,6 +121,7 @@ class SilConfig:
     listen_host: str = SIL_HOST  # where the bridge's MAVLink robot links listen (swarm-sim --listen)
     gcs: tuple[str, ...] = ()  # the bridge's ground-station feeds (sim_bridge.sil.ground_station)
     origin: str | None = None  # LAT,LON of the world origin on the ground station's map (with gcs)
+    firmware: str = "emulated"  # "c": the reference C firmware in the loop (sim_bridge.sil.c_firmware)
 
     def bridge_config(self, signing_key: bytes | None = None) -> BridgeConfig:
         return BridgeConfig(
@@ -256,7 +258,7 @@ class SilRun:
     """
 
     def __init__(self, config: SilConfig, contract: Contract = CONTRACT_V1) -> None:
-        self.config = config
+        self.config = c_firmware.prepare(config)  # as given, or ready for the C firmware
         self.contract = contract
         self.run_id = uuid.uuid4().hex[:12]
         self._checked: _Checked | None = None
@@ -307,6 +309,7 @@ class SilRun:
         try:
             self._start_bridge()
             self._wait_ready()
+            c_firmware.start_firmware(self)  # --firmware c: one C firmware process per robot
             for robot_id in range(1, cfg.n_robots + 1):
                 if self._interrupted.is_set():
                     raise KeyboardInterrupt
@@ -351,6 +354,7 @@ class SilRun:
             argv += ["--gcs", address]
         if cfg.origin is not None:
             argv += ["--origin", cfg.origin]
+        argv += c_firmware.bridge_arguments(self)  # --firmware c: the bridge keeps only the physics
         self._bridge = self._children.spawn("bridge", None, argv, self.work_dir / "bridge.log")
 
     def _wait_ready(self) -> None:
@@ -511,6 +515,8 @@ class SilRun:
     def _report(self) -> SilReport:
         assert self.work_dir is not None and self._bridge is not None
         summary = read_bridge_summary(self.work_dir / "bridge.json")
+        if summary is not None:
+            c_firmware.merge_firmware_counters(summary, self.work_dir, self.config.n_robots)
         if summary is None:
             raise SilError(f"the bridge wrote no summary (exit code {self._bridge.proc.returncode}): "
                            f"{self._bridge.tail()}")

@@ -13,7 +13,8 @@ import pytest
 
 from sim_bridge.sil.firmware_build import FUZZ, FUZZ_SANITIZED, STANDIN
 from tests.support.firmware import built
-from tests.support.processes import Processes
+from tests.support.network import udp_port_is_free
+from tests.support.processes import LEAK_GRACE_S, Processes
 
 
 @pytest.fixture(scope="session")
@@ -38,3 +39,16 @@ def processes(tmp_path: Path) -> Iterator[Processes]:
         yield procs
     finally:
         procs.close()
+
+
+@pytest.fixture
+def used_ports() -> Iterator[list[int]]:
+    """UDP ports a test used: each must be free again after it (nothing it started still holds one)."""
+    import time
+
+    ports: list[int] = []
+    yield ports
+    deadline = time.monotonic() + LEAK_GRACE_S
+    while any(not udp_port_is_free(p) for p in ports) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert all(udp_port_is_free(p) for p in ports), f"UDP ports left bound: {[p for p in ports if not udp_port_is_free(p)]}"
