@@ -27,6 +27,7 @@ import json
 import logging
 import platform
 import re
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -92,15 +93,29 @@ class CLibrary:
 
     REQUIRED = ("swarm_policy_q", "swarm_policy_act", "swarm_policy_identity")
 
-    def __init__(self, path: str | Path, contract: Contract = CONTRACT_V1) -> None:
+    def __init__(self, path: str | Path, contract: Contract = CONTRACT_V1, *, data: bytes | None = None) -> None:
+        """Load ``path`` -- exactly ``data`` when given (the bytes the caller already checked).
+
+        The bytes are loaded from a private copy: what was hashed is what runs, even if the file
+        changes meanwhile, and a library rebuilt at the same path is really loaded again (the
+        dynamic loader would hand back the one it already holds under that name).
+        """
         self.path = Path(path)
         self.contract = contract
+        payload = data if data is not None else self.path.read_bytes()
         try:
-            lib = ctypes.CDLL(str(self.path.resolve()))
-        except OSError as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise PolicyError(f"{self.path} cannot be loaded here ({first}); rebuild it on this machine with "
-                              f"make -C {self.path.parent}") from None
+            lib = self._load_private_copy(payload)
+        except OSError:
+            lib = None  # e.g. a temporary folder mounted noexec: load the file itself, if it still holds the bytes
+        if lib is None:
+            try:
+                if self.path.read_bytes() != payload:
+                    raise PolicyError(f"{self.path} changed while it was being loaded")
+                lib = ctypes.CDLL(str(self.path.resolve()))
+            except OSError as exc:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise PolicyError(f"{self.path} cannot be loaded here ({first}); rebuild it on this machine with "
+                                  f"make -C {self.path.parent}") from None
         missing = [name for name in self.REQUIRED if not hasattr(lib, name)]
         if missing:
             raise PolicyError(f"{self.path} lacks {', '.join(missing)}: it is not a library built from "
@@ -115,6 +130,13 @@ class CLibrary:
         self._q_fn = lib.swarm_policy_q
         self._act_fn = lib.swarm_policy_act
         self._q_out = np.zeros(contract.n_actions, dtype=np.float32)
+
+    @staticmethod
+    def _load_private_copy(payload: bytes) -> ctypes.CDLL:
+        with tempfile.TemporaryDirectory(prefix="swarm-policy-") as private:
+            copy = Path(private) / LIBRARY_NAME
+            copy.write_bytes(payload)
+            return ctypes.CDLL(str(copy))  # stays mapped after the copy is removed
 
     @property
     def handle(self) -> ctypes.CDLL:
@@ -184,7 +206,7 @@ class CPolicy:
         self._check_build(library_path, library_bytes)
         self.task = str(self.metadata.get("task", ""))
         self.contract_fingerprint = str(self.metadata["contract_fingerprint"])
-        self.library = CLibrary(library_path, contract)
+        self.library = CLibrary(library_path, contract, data=library_bytes)
         self._check_identity(library_path)
         self._check_probes(library_path)
 

@@ -294,9 +294,12 @@ def weights_from_onnx(path: str | Path, contract: Contract = CONTRACT_V1) -> Lst
     proto = onnx.load(str(path), load_external_data=False)
     graph = proto.graph
     inits = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
-    for node in graph.node:  # Constant nodes carrying a weight tensor count as initializers
+    for node in graph.node:  # a Constant carrying a tensor, or an Identity of a stored one (the exporter
+        # shares equal initializers that way, e.g. two zero biases), counts as stored
         if node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
             inits[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+        elif node.op_type == "Identity" and node.input[0] in inits:
+            inits[node.output[0]] = inits[node.input[0]]
     ops = [node.op_type for node in graph.node]
     others = sorted({op for op in ops if op not in _ONNX_GLUE_OPS | {"LSTM", "Gemm", "MatMul", "Add", "Relu"}})
     if ops.count("LSTM") != 1 or others:
