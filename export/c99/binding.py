@@ -63,6 +63,11 @@ class FeatureBinding:
         self._features = np.zeros(f, dtype=np.float32)
         self._chosen = np.zeros(contract.n_neighbours, dtype=np.int32)
 
+    @property
+    def cdll(self) -> ctypes.CDLL:
+        """The bound library (a benchmark calls swarm_robot_decide on it with prepared arguments)."""
+        return self._lib
+
     def messages(self, inputs: RobotInputs) -> ctypes.Array:
         m = len(inputs.ages_s)
         array = (self.Message * max(m, 1))()
