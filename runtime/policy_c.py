@@ -14,7 +14,8 @@ an :class:`~runtime.model_integrity.IntegrityError` for the integrity checks):
 * ``expected_sha256`` (``--model-sha256``): the library file's SHA-256, checked first;
 * a manifest whose seal, or (with ``swarm_key``) signature, does not match;
 * a manifest built for another contract (names the fields that differ);
-* a generated source file edited after export (when the sources are in the folder);
+* a generated source file (``swarm_policy.c``/``.h``) edited after export (when the sources are in
+  the folder; the Makefile is the user's to adapt);
 * a library that cannot be loaded here (another architecture), lacks the policy API, or
   whose compiled-in identity or probe Q-values differ from the manifest's.
 """
@@ -38,11 +39,11 @@ from runtime.errors import ContractError
 from runtime.model_integrity import IntegrityError, file_sha256
 from runtime.policy import PolicyError
 from runtime.policy_c_manifest import (
-    GENERATED_FILES,
     LIBRARY_NAME,
     MANIFEST_FORMAT,
     MANIFEST_KIND,
     MANIFEST_NAME,
+    SOURCE_FILES,
     check_manifest_seal,
 )
 
@@ -239,7 +240,7 @@ class CPolicy:
 
     def _check_sources(self) -> None:
         digests = self.metadata.get("files", {})
-        for name in GENERATED_FILES:
+        for name in SOURCE_FILES:
             source = self.path / name
             if not source.is_file():
                 log.debug("%s is not in the folder (a deployment may carry only the library); not checked", name)

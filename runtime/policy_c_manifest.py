@@ -48,6 +48,7 @@ __all__ = [
     "SOURCE_NAME",
     "MAKEFILE_NAME",
     "GENERATED_FILES",
+    "SOURCE_FILES",
     "MANIFEST_KIND",
     "MANIFEST_FORMAT",
     "SEAL_KEY",
@@ -64,6 +65,8 @@ SOURCE_NAME = "swarm_policy.c"
 MAKEFILE_NAME = "Makefile"
 #: the files swarm-export writes into a C policy folder (the library is built from them)
 GENERATED_FILES = (HEADER_NAME, SOURCE_NAME, MAKEFILE_NAME)
+#: the generated files the runtime checks against the manifest (the Makefile is the user's to adapt)
+SOURCE_FILES = (HEADER_NAME, SOURCE_NAME)
 MANIFEST_KIND = "swarm-c99-policy"
 MANIFEST_FORMAT = 1
 SEAL_KEY = "seal"

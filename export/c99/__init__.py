@@ -5,6 +5,7 @@
 * :mod:`export.c99.toolchain` -- compiling it: the host library, strict builds, Cortex-M4F sizes, timing;
 * :mod:`export.c99.binding` -- ctypes access to the C feature step, window and decision (checks, tests, benchmarks);
 * :mod:`export.c99.checks` -- parity with the ONNX model, feature equality with the Python contract;
+* :mod:`export.c99.footprint` -- the footprint report (flash, RAM, FLOPs, time per decision);
 * :mod:`export.c99.exporter` -- the export itself: folder, files, checks, footprint, sealed manifest.
 
 The runtime side (loading the library) is :mod:`runtime.policy_c`; docs/c99_export.md is the user's guide.

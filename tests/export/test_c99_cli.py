@@ -195,6 +195,9 @@ def test_the_c_backend_needs_neither_torch_nor_onnxruntime(export_folder):
 
 
 def test_an_edited_source_or_manifest_is_refused(folder_copy):
+    makefile = folder_copy / "Makefile"
+    makefile.write_text(makefile.read_text().replace("-march=native", "-march=x86-64-v2"))
+    CPolicy(folder_copy)  # the Makefile is the user's to adapt (another CPU, another compiler)
     source = folder_copy / SOURCE_NAME
     source.write_text(source.read_text() + "\n/* an edit */\n")
     with pytest.raises(IntegrityError, match="swarm_policy.c was changed after export"):
