@@ -210,6 +210,9 @@ class CPolicy:
         self.library = CLibrary(library_path, contract, data=library_bytes)
         self._check_identity(library_path)
         self._check_probes(library_path)
+        log.info("C policy %s: task %s, %s weights sha256 %s, library sha256 %s%s", self.path, self.task,
+                 self.metadata["weights"].get("format"), self.metadata["weights"].get("sha256"),
+                 file_sha256(library_bytes), ", signed" if signed else "")
 
     # ---- checks ------------------------------------------------------------------------------
     @staticmethod
