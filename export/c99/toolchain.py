@@ -191,6 +191,7 @@ def _template_text(name: str) -> str:
 
 def _linked_flash(compiler: str, size_tool: str, folder: Path, tmp: Path) -> int | None:
     """Flash of a minimal program making one decision, less the same program making none."""
+    folder = folder.resolve()  # the compiler runs in a temporary folder
     program = tmp / "m4_main.c"
     program.write_text(_template_text("m4_main.c"), encoding="utf-8")
     totals = []
@@ -262,6 +263,7 @@ class DecisionTiming:
 def time_decisions(folder: Path, compiler: str, *, decisions: int = 20000, messages: int = 6,
                    core: int | None = None) -> DecisionTiming:
     """Compile the timing program against the folder's sources and run it (pinned to ``core``)."""
+    folder = folder.resolve()  # the compiler runs in a temporary folder
     with tempfile.TemporaryDirectory(prefix="swarm-bench-") as tmp_name:
         tmp = Path(tmp_name)
         program = tmp / "bench_main.c"

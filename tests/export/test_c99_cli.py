@@ -268,3 +268,12 @@ def test_signature_and_pinned_library(test_onnx, tmp_path, caplog):
     with caplog.at_level(logging.WARNING):
         CPolicy(unsigned, swarm_key=key)
     assert "carries no signature" in caplog.text
+
+
+def test_an_output_folder_given_relative_to_the_working_directory_exports(test_onnx, tmp_path, monkeypatch, capsys):
+    # the compiler runs in temporary folders: a relative -o must still name the user's folder
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _export([test_onnx, "--target", "c99", "-o", "policy_c/"], capsys)
+    assert code == 0, err
+    assert (tmp_path / "policy_c" / LIBRARY_NAME).is_file() and (tmp_path / "policy_c" / SOURCE_NAME).is_file()
+    assert "time: on this machine" in out
