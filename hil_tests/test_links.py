@@ -1,5 +1,6 @@
-"""The runtime against a robot's firmware link: on the twin (a real-time bridge process) or,
-with ``--firmware-link``, on a real robot.  Only what the robot itself reports is used."""
+"""The runtime against a robot's firmware link: on the twin (a real-time bridge process), the C
+firmware's robots, or, with ``--firmware-link``, a real robot.  Only what the robot itself reports
+is used."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import pytest
 from runtime.contract import CONTRACT_V1
 from runtime.messages import RobotStatus
 from tests.support.logs import read_jsonl
-from tests.support.rig import firmware, observe_sensor_frames
+from tests.support.rig import firmware, observe_link
 
 pytestmark = pytest.mark.slow
 
@@ -49,7 +50,8 @@ def test_the_runtime_answers_every_sensor_frame_with_a_wheel_command(rig, proces
     seqs = [t["frame_seq"] for t in ticks]
     assert seqs == sorted(set(seqs)), "one command per frame, in order"
     assert all(0 <= t["action"] < CONTRACT_V1.n_actions for t in ticks)
-    assert all(t["frame_status"] == "OK" for t in ticks)
+    # a real robot may still report the watchdog of an earlier run in the frame before its first command
+    assert all(t["frame_status"] == "OK" for t in ticks[1 if rig.hardware else 0:])
     assert read_jsonl(log)[-1]["event"] == "exit"
     if not rig.hardware:
         assert fw.summary()["robots"][robot - 1]["commands"] >= 15
@@ -64,7 +66,8 @@ def test_the_firmware_stops_the_wheels_within_half_a_second_of_a_killed_runtime(
                                "runtime")
         _wait_for(lambda: sum(line.get("event") == "tick" for line in read_jsonl(log)) >= 5, 60, "5 policy steps")
         processes.stop(proc, signal.SIGKILL)  # no goodbye: the runtime cannot send its stop
-        frames = observe_sensor_frames(fw.addresses[robot], robot, fw.signing_key_file, 2.0)
+        seen = observe_link(fw.addresses[robot], robot, fw.signing_key_file, 2.0)
+        frames = [f for _, f in seen.frames]
     last = [line for line in read_jsonl(log) if line.get("event") == "tick"][-1]
     assert last["action"] == 1, "the robot was driving"
     # the last command left right after frame `last`; by the firmware's clock the wheels must be
@@ -73,3 +76,6 @@ def test_the_firmware_stops_the_wheels_within_half_a_second_of_a_killed_runtime(
     assert len(after) >= 3, f"too few frames observed after the watchdog: {len(frames)} in all"
     assert all(f.status is RobotStatus.STOPPED_BY_TIMEOUT for f in after)
     assert len({f.pose for f in after}) == 1, "the robot did not move after its watchdog fired"
+    # and its heartbeats say so too (the firmware's clock: the frame times bound them)
+    late = [h for t, h in seen.heartbeats if t > seen.frames[0][0] + TAU]
+    assert late and all(h.status is RobotStatus.STOPPED_BY_TIMEOUT for h in late)

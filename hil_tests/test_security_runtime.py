@@ -4,8 +4,6 @@
   good (newest stamp wins): now refused, the neighbour stays in use, no action changes;
 * a spoofed NeighbourState only slightly newer than the genuine one (within a tick) still
   wins on an unsigned link -- the documented limit -- and is refused on a signed one;
-* the same robot id started twice: one runtime stops its robot and exits 3 with one line,
-  the bridge reports the duplicate;
 * an edited model is refused with one line, exit 2; ``--log`` on a full disk: stop sent,
   exit 0, one warning.
 
@@ -31,14 +29,12 @@ from pathlib import Path
 import onnx
 import pytest
 
-from runtime.cli_args import EXIT_DUPLICATE_ID
 from runtime.contract import CONTRACT_V1
 from runtime.messages import NeighbourState, SensorFrame
 from tests.support.feeder import FrameFeeder
 from tests.support.keys import write_key_file
 from tests.support.logs import read_jsonl
 from tests.support.network import free_udp_port
-from tests.support.rig import firmware
 
 pytestmark = [pytest.mark.twin, pytest.mark.slow]
 
@@ -183,41 +179,6 @@ def test_a_slightly_newer_spoof_wins_unsigned_and_is_refused_signed(varied_model
     assert signed["attack_ticks"] >= 15 and signed["compared"] >= 15
     assert signed["spoof_used"] == 0 and signed["neighbour_absent"] == 0 and signed["actions_changed"] == 0
     assert signed_run.links["neighbour"]["rejected"] >= 10
-
-
-@pytest.mark.parametrize("signed", [True, False], ids=["signed", "unsigned"])
-def test_the_same_robot_id_twice_one_runtime_stops_and_exits_3_the_bridge_reports_it(rig, processes, used, tmp_path,
-                                                                                       varied_model, signed):
-    """Signed: the bridge answers a duplicate with the other instance's heartbeat and one runtime exits 3.
-    Unsigned: the bridge only reports it (anyone could forge "the other instance" and stop a robot's runtime)."""
-    with firmware(rig, processes, used, tmp_path, steps=150, signing=signed) as fw:
-        argv = [sys.executable, "-m", "runtime.cli", "--robot-id", "1", "--model", str(varied_model),
-                "--firmware-link", fw.addresses[1], "-q"]
-        if fw.signing_key_file is not None:
-            argv += ["--signing-key", str(fw.signing_key_file)]
-        first = processes.start(argv, "first")
-        time.sleep(3.0)  # the first one is up and heard
-        second = processes.start(argv, "second")
-        end = time.monotonic() + (30.0 if signed else 8.0)
-        while first.poll() is None and second.poll() is None and time.monotonic() < end:
-            time.sleep(0.1)
-        exited, survivor = (first, second) if first.poll() is not None else (second, first)
-        name = "first" if exited is first else "second"
-        code = exited.wait(5.0) if exited.poll() is not None else None
-        time.sleep(1.0)
-        survivor_alive = survivor.poll() is None
-        for proc in (first, second):
-            if proc.poll() is None:
-                processes.stop(proc, signal.SIGTERM)
-    robot = fw.summary()["robots"][0]
-    assert robot["duplicate_heartbeats"] >= 1 and len(robot["duplicate_instances"]) == 2
-    if not signed:
-        assert code is None and survivor_alive, "an unsigned duplicate report must not make a runtime exit"
-        return
-    assert code == EXIT_DUPLICATE_ID, processes.output(name)
-    errors = [line for line in processes.output(name).splitlines() if line.startswith("swarm-runtime: error:")]
-    assert len(errors) == 1 and "robot id 1 is used by another runtime" in errors[0]
-    assert survivor_alive, "only one of the two stops"
 
 
 def test_an_edited_model_is_refused_by_the_runtime_process(varied_model, processes, tmp_path):

@@ -31,7 +31,7 @@ from runtime.errors import ConfigError
 if TYPE_CHECKING:
     from sim_bridge.sil.launcher import SilConfig, SilRun
 
-__all__ = ["FIRMWARE_CHOICES", "prepare", "bridge_arguments", "start_firmware", "merge_firmware_counters"]
+__all__ = ["FIRMWARE_CHOICES", "prepare", "bridge_arguments", "start_firmware", "merge_firmware_counters", "StandinSwarm"]
 
 #: ``swarm-sil --firmware``: the bridge's Python emulation, or the reference C firmware
 FIRMWARE_CHOICES = ("emulated", "c")
@@ -110,3 +110,174 @@ def merge_firmware_counters(summary: dict[str, Any], work_dir: Path, n_robots: i
             "received": c.get("commands", 0) + c.get("heartbeats_heard", 0) + c.get("ignored", 0),
             "dropped": c.get("dropped", 0), "malformed": c.get("malformed", 0), "rejected": c.get("rejected", 0),
         }
+
+
+# ---- C firmware robots to test against: swarm-fw-standin driven by a real-time twin --------------
+class StandinSwarm:
+    """``n_robots`` C firmware robots driven by the twin, waiting for runtimes (or the HIL suite) to talk to them.
+
+    The bridge (``swarm-sim --firmware external``, real time, the episode as long as
+    ``steps``) keeps the physics; robot k's firmware listens on
+    ``mavlink:udpin:127.0.0.1:{port_base + k}`` (:attr:`firmware_link`, a template with ``{id}``
+    for ``--firmware-link``).  ``test_commands``: the firmware obeys the bring-up test commands
+    (pause frames, reboot).  ``env``: the children's environment (default: this process's).
+    A context manager; :meth:`stop` ends every process.
+    """
+
+    def __init__(self, work_dir: Path, n_robots: int = 2, *, port_base: int | None = None,
+                 key_file: Path | None = None, test_commands: bool = True, steps: int = 20000,
+                 task: str = "dispersion", env: dict[str, str] | None = None) -> None:
+        if port_base is None:
+            port_base = _free_port_base_of_hundreds(n_robots)
+        if port_base % 100 or n_robots > 99:
+            raise ConfigError("the port base must be a multiple of 100 (robot k listens on port base + k)")
+        self.work_dir, self.n_robots, self.port_base = work_dir, n_robots, port_base
+        self.key_file, self.test_commands, self.steps, self.task = key_file, test_commands, steps, task
+        self.env = env
+        self._procs: list[Any] = []
+
+    @property
+    def firmware_link(self) -> str:
+        """The runtime side of robot ``{id}``'s link (a ``--firmware-link`` template)."""
+        return f"mavlink:udpout:127.0.0.1:{self.port_base // 100}{{id:02d}}"
+
+    def __enter__(self) -> "StandinSwarm":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _spawn(self, argv: list[str], name: str) -> Any:
+        import subprocess
+
+        with open(self.work_dir / f"{name}.out", "ab") as out:
+            proc = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
+                                    start_new_session=True, env=self.env)
+        self._procs.append(proc)
+        return proc
+
+    def start(self, ready_timeout_s: float = 60.0) -> None:
+        import sys
+        import time
+
+        from sim_bridge.sil.firmware_build import STANDIN, build
+
+        program = build(STANDIN)
+        ticks = self.work_dir / "bridge-ticks.jsonl"
+        bridge = self._spawn([
+            sys.executable, "-m", "sim_bridge.sil.cli", "--task", self.task, "--robots", str(self.n_robots),
+            "--port-base", str(self.port_base), "--realtime", "--steps", str(self.steps), "--no-settle-stop",
+            "--join-timeout-s", "0", "--firmware", "external", "--physics-port", str(self.port_base),
+            "--json", str(self.work_dir / "bridge.json"), "--tick-log", str(ticks), "--quiet"], "bridge")
+        try:
+            deadline = time.monotonic() + ready_timeout_s
+            while not (ticks.exists() and '"ready"' in ticks.read_text()):
+                if bridge.poll() is not None or time.monotonic() > deadline:
+                    raise ConfigError(f"the bridge did not start: {(self.work_dir / 'bridge.out').read_text()[-500:]}")
+                time.sleep(0.05)
+            for k in range(1, self.n_robots + 1):
+                argv = [str(program), "--robot-id", str(k), "--link", f"mavlink:udpin:127.0.0.1:{self.port_base + k}",
+                        "--physics", f"127.0.0.1:{self.port_base}", "--log", str(self.work_dir / f"firmware{k}.jsonl")]
+                argv += ["--key-file", str(self.key_file)] if self.key_file is not None else []
+                argv += ["--test-commands"] if self.test_commands else []
+                self._spawn(argv, f"firmware{k}")
+            for k in range(1, self.n_robots + 1):
+                log = self.work_dir / f"firmware{k}.jsonl"
+                while not (log.exists() and '"start"' in log.read_text()):
+                    if time.monotonic() > deadline:
+                        raise ConfigError(f"firmware {k} did not start: "
+                                          f"{(self.work_dir / f'firmware{k}.out').read_text()[-500:]}")
+                    time.sleep(0.05)
+        except BaseException:
+            self.stop()
+            raise
+
+    def stop(self) -> None:
+        import contextlib
+        import os
+        import signal
+        import subprocess
+
+        for proc in self._procs:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(proc.pid, signal.SIGTERM)
+        for proc in self._procs:
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5.0)
+        self._procs = []
+
+
+def _free_port_base_of_hundreds(n_robots: int) -> int:
+    """A multiple of 100 whose ports base .. base + n are free on loopback now."""
+    import socket
+
+    for _ in range(200):
+        base = random.randrange(200, 600) * 100
+        socks = []
+        try:
+            for port in range(base, base + n_robots + 1):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise ConfigError("no free block of UDP ports found")
+
+
+# ---- python -m sim_bridge.sil.c_firmware: C firmware robots for a HIL run by hand -------------------
+def main(argv: list[str] | None = None) -> int:
+    """Start C firmware robots driven by the twin and wait; print the ``--firmware-link`` to test them with."""
+    import signal
+    import tempfile
+    import time
+
+    from runtime.cli_args import command_parser, fail, setup_logging
+    from runtime.errors import SwarmError
+
+    prog = "python -m sim_bridge.sil.c_firmware"
+    p = command_parser(prog, "Robots running the reference C firmware, their physics the twin's, until Ctrl-C: "
+                             "a stand-in for a lab's robots (pytest hil_tests --firmware-link ...).")
+    p.add_argument("--robots", type=int, default=2, metavar="N", help="how many (robot ids 1..N; default 2)")
+    p.add_argument("--port-base", type=int, default=None, metavar="P",
+                   help="a multiple of 100: robot k listens on 127.0.0.1:P+k, the physics port is P (default: free)")
+    p.add_argument("--signing-key-file", type=Path, default=None, metavar="FILE", help="the swarm key: sign the links")
+    p.add_argument("--no-test-commands", action="store_true", help="the firmware ignores the bring-up test commands")
+    p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep the processes' logs in DIR")
+    args = p.parse_args(argv)
+    setup_logging(args)
+    work = args.logs if args.logs is not None else Path(tempfile.mkdtemp(prefix="swarm-c-firmware-"))
+    work.mkdir(parents=True, exist_ok=True)
+    stopping: list[int] = []
+    signal.signal(signal.SIGTERM, lambda signum, frame: stopping.append(signum))
+    try:
+        swarm = StandinSwarm(work, args.robots, port_base=args.port_base, key_file=args.signing_key_file,
+                             test_commands=not args.no_test_commands)
+        swarm.start()
+    except SwarmError as exc:
+        return fail(prog, str(exc))
+    ids = ",".join(str(k) for k in range(1, args.robots + 1))
+    key = f" --signing-key-file {args.signing_key_file}" if args.signing_key_file else ""
+    tests = "" if args.no_test_commands else " --firmware-test-commands"
+    print(f"{args.robots} C firmware robots running (logs {work}); test them with:\n"
+          f"  pytest hil_tests --firmware-link '{swarm.firmware_link}' --robot-ids {ids}{key}{tests}", flush=True)
+    try:
+        while not stopping:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        swarm.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
