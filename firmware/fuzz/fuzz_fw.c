@@ -11,7 +11,7 @@
  * FILE: inputs back to back, each  kind (u8) | length (u32 LE) | bytes:
  *   kind 0: a MAVLink datagram; 1: bytes of a MAVLink serial stream;
  *   kind 2: a CAN frame: id (u32 LE), flags (u8: bit 0 FD), data;
- *   kind 3: the clocks advance by the u32 LE milliseconds in the bytes.
+ *   kind 3: the clocks advance by the u32 LE milliseconds in the bytes; kind 4: the monotonic clock only.
  *
  * The HAL here is a fake: clocks set by the inputs (monotonic starts at 1000 ms, wall clock at
  * 1,800,000,000 s), fixed sensing, and everything sent printed (probe) or counted (fuzz).
@@ -201,11 +201,13 @@ static void apply(swarm_fw_t *fw, fake_hal_t *hal, const input_t *in)
                       ((uint32_t)in->bytes[3] << 24);
         uint32_t len = in->n - 5u;
         swarm_fw_receive_can(fw, id, in->bytes + 5, (uint8_t)(len > 255u ? 255u : len), (in->bytes[4] & 1u) != 0);
-    } else if (in->kind == 3 && in->n >= 4) {
+    } else if ((in->kind == 3 || in->kind == 4) && in->n >= 4) {
         uint32_t ms = (uint32_t)in->bytes[0] | ((uint32_t)in->bytes[1] << 8) | ((uint32_t)in->bytes[2] << 16) |
                       ((uint32_t)in->bytes[3] << 24);
         hal->millis += ms;
-        hal->unix_ms += ms;
+        if (in->kind == 3) {
+            hal->unix_ms += ms;
+        }
     }
     swarm_fw_poll(fw);
 }

@@ -97,7 +97,8 @@ typedef struct {
 #define SWARM_FW_SENDERS 8          /* MAVLink senders whose header sequence is tracked */
 #define SWARM_FW_REPLAY_STREAMS 16  /* MAVLink signing streams remembered */
 #define SWARM_FW_STREAM_BUFFER 576  /* MAVLink serial: bytes held between receives (2 frames + a bit) */
-#define SWARM_FW_CAN_KEYS 4         /* CAN transfer keys (type, source, destination) reassembled at once */
+#define SWARM_FW_CAN_TRANSFERS 16   /* CAN transfers reassembled at once, all streams together */
+#define SWARM_FW_CAN_BROKEN 8       /* CAN streams whose damage is remembered as counted */
 #define SWARM_FW_CAN_RX_STREAMS 4   /* CAN (type, source) streams whose link sequence is tracked */
 #define SWARM_FW_CAN_MAX_BODY 24    /* the largest body a firmware receives (authenticated command) */
 
@@ -124,22 +125,21 @@ typedef struct {
 
 typedef struct {
     bool used;
+    uint32_t key;           /* type << 24 | source << 16 | dest << 8 | authenticated */
     uint8_t next_index;
     uint8_t have;           /* body bytes so far */
     bool counted;           /* its loss is already counted */
     uint32_t started_ms;
-    uint32_t serial;        /* start order: the oldest of equals goes first */
+    uint32_t serial;        /* start order: the oldest goes first */
     uint8_t body[SWARM_FW_CAN_MAX_BODY];
 } swarm_fw_can_partial_t;
 
 typedef struct {
-    uint32_t key;           /* type << 24 | source << 16 | dest << 8 | authenticated */
     bool used;
-    bool broken;            /* damage already counted; stray frames dropped quietly */
-    uint32_t broken_ms;
-    uint32_t touched;
-    swarm_fw_can_partial_t transfers[SWARM_CAN_TRANSFERS_PER_STREAM];
-} swarm_fw_can_key_t;
+    uint32_t key;           /* a stream whose damage is counted: its stray frames are dropped quietly */
+    uint32_t since_ms;
+    uint32_t serial;        /* marking order: the oldest mark goes first when the table is full */
+} swarm_fw_can_broken_t;
 
 #define SWARM_FW_CAN_RECORD_BYTES 9 /* a received record's payload after its link sequence */
 
@@ -195,7 +195,8 @@ typedef struct swarm_fw {
     uint64_t can_tx_freshness[8];
     uint32_t can_serial;       /* start order of transfers */
     uint32_t can_clock;        /* use order of keys and streams */
-    swarm_fw_can_key_t can_keys[SWARM_FW_CAN_KEYS];
+    swarm_fw_can_partial_t can_partials[SWARM_FW_CAN_TRANSFERS];
+    swarm_fw_can_broken_t can_broken[SWARM_FW_CAN_BROKEN];
     swarm_fw_can_stream_t can_streams[SWARM_FW_CAN_RX_STREAMS];
 } swarm_fw_t;
 

@@ -372,7 +372,11 @@ static outcome_t finish(swarm_fw_t *fw, const header_t *h, const uint8_t *body, 
     return check_payload(h, payload);
 }
 
-/* ---- reassembly (can_reassembly.Reassembler, for the keys a firmware reads) -------------------- */
+/* ---- reassembly (can_reassembly.Reassembler, for the streams a firmware reads) ----------------- */
+/* A pool of SWARM_FW_CAN_TRANSFERS partial transfers shared by every (type, source, destination,
+ * authenticated) key, at most SWARM_CAN_TRANSFERS_PER_STREAM of one key side by side; when the
+ * pool is full the oldest transfer goes (counted), as the reference drops its oldest beyond
+ * max_partials.  Broken keys (damage counted once) in a table of SWARM_FW_CAN_BROKEN. */
 static void drop_transfer(swarm_fw_t *fw, swarm_fw_can_partial_t *t, bool count)
 {
     if (count && !t->counted) {
@@ -383,94 +387,101 @@ static void drop_transfer(swarm_fw_t *fw, swarm_fw_can_partial_t *t, bool count)
 
 static void expire(swarm_fw_t *fw, uint32_t now)
 {
-    unsigned k, j;
-    for (k = 0; k < SWARM_FW_CAN_KEYS; k++) {
-        swarm_fw_can_key_t *slot = &fw->can_keys[k];
-        bool any = false;
-        if (!slot->used) {
-            continue;
+    unsigned k;
+    for (k = 0; k < SWARM_FW_CAN_TRANSFERS; k++) {
+        swarm_fw_can_partial_t *t = &fw->can_partials[k];
+        if (t->used && now - t->started_ms > SWARM_CAN_REASSEMBLY_TIMEOUT_MS) {
+            drop_transfer(fw, t, true);
         }
-        for (j = 0; j < SWARM_CAN_TRANSFERS_PER_STREAM; j++) {
-            swarm_fw_can_partial_t *t = &slot->transfers[j];
-            if (t->used && now - t->started_ms > SWARM_CAN_REASSEMBLY_TIMEOUT_MS) {
-                drop_transfer(fw, t, true);
-            }
-            any = any || t->used;
-        }
-        if (slot->broken && now - slot->broken_ms > SWARM_CAN_REASSEMBLY_TIMEOUT_MS) {
-            slot->broken = false;
-        }
-        if (!any && !slot->broken) {
-            slot->used = false;
+    }
+    for (k = 0; k < SWARM_FW_CAN_BROKEN; k++) {
+        swarm_fw_can_broken_t *b = &fw->can_broken[k];
+        if (b->used && now - b->since_ms > SWARM_CAN_REASSEMBLY_TIMEOUT_MS) {
+            b->used = false;
         }
     }
 }
 
-static swarm_fw_can_key_t *key_slot(swarm_fw_t *fw, uint32_t key, bool make)
+static swarm_fw_can_broken_t *broken_entry(swarm_fw_t *fw, uint32_t key)
 {
-    swarm_fw_can_key_t *slot = NULL;
-    unsigned k, j;
-    for (k = 0; k < SWARM_FW_CAN_KEYS; k++) {
-        swarm_fw_can_key_t *s = &fw->can_keys[k];
-        if (s->used && s->key == key) {
-            s->touched = ++fw->can_clock;
-            return s;
-        }
-        if (slot == NULL || (slot->used && (!s->used || (int32_t)(s->touched - slot->touched) < 0))) {
-            slot = s;
+    unsigned k;
+    for (k = 0; k < SWARM_FW_CAN_BROKEN; k++) {
+        if (fw->can_broken[k].used && fw->can_broken[k].key == key) {
+            return &fw->can_broken[k];
         }
     }
-    if (!make) {
-        return NULL;
+    return NULL;
+}
+
+static void clear_broken(swarm_fw_t *fw, uint32_t key)
+{
+    swarm_fw_can_broken_t *b = broken_entry(fw, key);
+    if (b != NULL) {
+        b->used = false;
     }
-    if (slot->used) { /* full: the key used longest ago goes, its transfers counted as lost */
-        for (j = 0; j < SWARM_CAN_TRANSFERS_PER_STREAM; j++) {
-            if (slot->transfers[j].used) {
-                drop_transfer(fw, &slot->transfers[j], true);
+}
+
+static void mark_broken(swarm_fw_t *fw, uint32_t key, uint32_t now)
+{
+    /* the stream's damage is counted once: its waiting transfers will not be counted again */
+    swarm_fw_can_broken_t *slot = broken_entry(fw, key);
+    unsigned k;
+    if (slot == NULL) {
+        for (k = 0; k < SWARM_FW_CAN_BROKEN; k++) {
+            swarm_fw_can_broken_t *b = &fw->can_broken[k];
+            if (slot == NULL || (slot->used && (!b->used || (int32_t)(b->serial - slot->serial) < 0))) {
+                slot = b; /* a free entry, else the oldest mark */
             }
         }
     }
-    memset(slot, 0, sizeof *slot);
     slot->used = true;
     slot->key = key;
-    slot->touched = ++fw->can_clock;
-    return slot;
-}
-
-static void mark_broken(swarm_fw_can_key_t *slot, uint32_t now)
-{
-    unsigned j;
-    slot->broken = true;
-    slot->broken_ms = now;
-    for (j = 0; j < SWARM_CAN_TRANSFERS_PER_STREAM; j++) {
-        slot->transfers[j].counted = true; /* the stream's damage is counted once */
+    slot->since_ms = now;
+    slot->serial = ++fw->can_serial;
+    for (k = 0; k < SWARM_FW_CAN_TRANSFERS; k++) {
+        if (fw->can_partials[k].used && fw->can_partials[k].key == key) {
+            fw->can_partials[k].counted = true;
+        }
     }
 }
 
-static void start_transfer(swarm_fw_t *fw, swarm_fw_can_key_t *slot, const uint8_t *data, uint32_t now)
+static void start_transfer(swarm_fw_t *fw, uint32_t key, const uint8_t *data, uint32_t now)
 {
-    swarm_fw_can_partial_t *t = NULL, *least = NULL;
-    unsigned j;
-    for (j = 0; j < SWARM_CAN_TRANSFERS_PER_STREAM; j++) {
-        swarm_fw_can_partial_t *e = &slot->transfers[j];
+    swarm_fw_can_partial_t *free_slot = NULL, *least = NULL, *oldest = NULL, *t;
+    unsigned k, of_key = 0;
+    for (k = 0; k < SWARM_FW_CAN_TRANSFERS; k++) {
+        swarm_fw_can_partial_t *e = &fw->can_partials[k];
         if (!e->used) {
-            if (t == NULL) {
-                t = e;
+            if (free_slot == NULL) {
+                free_slot = e;
             }
             continue;
         }
-        /* the least advanced, the oldest of equals */
+        if (oldest == NULL || (int32_t)(e->serial - oldest->serial) < 0) {
+            oldest = e;
+        }
+        if (e->key != key) {
+            continue;
+        }
+        of_key++;
+        /* the least advanced of the key's transfers, the oldest of equals */
         if (least == NULL || e->next_index < least->next_index ||
             (e->next_index == least->next_index && (int32_t)(e->serial - least->serial) < 0)) {
             least = e;
         }
     }
-    if (t == NULL) {
+    if (of_key >= SWARM_CAN_TRANSFERS_PER_STREAM) {
         drop_transfer(fw, least, true);
         t = least;
+    } else if (free_slot != NULL) {
+        t = free_slot;
+    } else {
+        drop_transfer(fw, oldest, true); /* the pool is full: the oldest transfer goes */
+        t = oldest;
     }
     memset(t, 0, sizeof *t);
     t->used = true;
+    t->key = key;
     t->next_index = 1;
     t->started_ms = now;
     t->serial = ++fw->can_serial;
@@ -492,70 +503,58 @@ static void on_outcome(swarm_fw_t *fw, outcome_t outcome, const header_t *h, con
 static void first_frame(swarm_fw_t *fw, const header_t *h, const uint8_t *data, uint8_t len, uint32_t now)
 {
     size_t need = wire_body_bytes(h);
-    swarm_fw_can_key_t *slot = key_slot(fw, key_of(h), false);
     uint8_t payload[SWARM_FW_CAN_MAX_BODY];
-    if (slot != NULL) {
-        slot->broken = false;
-    }
+    clear_broken(fw, key_of(h));
     if (len == need || (need > SWARM_CAN_CLASSIC_PAYLOAD_BYTES && len == fd_length(need))) {
         /* the whole body in one frame (CAN FD; padding ignored) */
         on_outcome(fw, finish(fw, h, data, need, payload), h, payload);
         return;
     }
-    slot = key_slot(fw, key_of(h), true);
     if (need > SWARM_CAN_CLASSIC_PAYLOAD_BYTES && len == SWARM_CAN_CLASSIC_PAYLOAD_BYTES) {
-        start_transfer(fw, slot, data, now);
+        start_transfer(fw, key_of(h), data, now);
         return;
     }
-    mark_broken(slot, now);
+    mark_broken(fw, key_of(h), now);
     fw->counters.malformed++; /* a first frame of the wrong length */
 }
 
 static void continuation(swarm_fw_t *fw, const header_t *h, const uint8_t *data, uint8_t len, uint32_t now)
 {
     size_t need = wire_body_bytes(h);
+    uint32_t key = key_of(h);
     long expected = (long)need - (long)SWARM_CAN_CLASSIC_PAYLOAD_BYTES * h->index;
-    swarm_fw_can_key_t *slot = key_slot(fw, key_of(h), false);
-    bool waiting = false;
-    unsigned j;
+    swarm_fw_can_partial_t *waiting[SWARM_FW_CAN_TRANSFERS];
+    unsigned n_waiting = 0, k, d, e;
     if (expected > SWARM_CAN_CLASSIC_PAYLOAD_BYTES) {
         expected = SWARM_CAN_CLASSIC_PAYLOAD_BYTES;
     }
-    if (slot != NULL) {
-        for (j = 0; j < SWARM_CAN_TRANSFERS_PER_STREAM; j++) {
-            waiting = waiting || (slot->transfers[j].used && slot->transfers[j].next_index == h->index);
+    for (k = 0; k < SWARM_FW_CAN_TRANSFERS; k++) {
+        swarm_fw_can_partial_t *t = &fw->can_partials[k];
+        if (t->used && t->key == key && t->next_index == h->index) {
+            waiting[n_waiting++] = t;
         }
     }
-    if (waiting && (long)len == expected) {
+    /* in start order, as the reference keeps them: the first genuine one to complete wins */
+    for (d = 1; d < n_waiting; d++) {
+        for (e = d; e > 0 && (int32_t)(waiting[e]->serial - waiting[e - 1]->serial) < 0; e--) {
+            swarm_fw_can_partial_t *tmp = waiting[e];
+            waiting[e] = waiting[e - 1];
+            waiting[e - 1] = tmp;
+        }
+    }
+    if (n_waiting > 0 && (long)len == expected) {
         /* every transfer waiting for this index takes it; the CRC (and MAC) decide at the end */
-        swarm_fw_can_partial_t *done[SWARM_CAN_TRANSFERS_PER_STREAM];
-        unsigned n_done = 0, d, e;
-        uint8_t payload[SWARM_FW_CAN_MAX_BODY];
+        uint8_t payload[SWARM_FW_CAN_MAX_BODY], result[SWARM_FW_CAN_MAX_BODY];
         bool have_result = false;
-        uint8_t result_payload[SWARM_FW_CAN_MAX_BODY];
-        for (j = 0; j < SWARM_CAN_TRANSFERS_PER_STREAM; j++) {
-            swarm_fw_can_partial_t *t = &slot->transfers[j];
-            if (!t->used || t->next_index != h->index) {
-                continue;
-            }
+        for (d = 0; d < n_waiting; d++) {
+            swarm_fw_can_partial_t *t = waiting[d];
+            outcome_t o;
             memcpy(t->body + t->have, data, len);
             t->have = (uint8_t)(t->have + len);
             t->next_index++;
-            if (t->have >= need) {
-                done[n_done++] = t;
+            if (t->have < need) {
+                continue;
             }
-        }
-        /* in start order, as the reference completes them: the first genuine one wins */
-        for (d = 1; d < n_done; d++) {
-            for (e = d; e > 0 && (int32_t)(done[e]->serial - done[e - 1]->serial) < 0; e--) {
-                swarm_fw_can_partial_t *tmp = done[e];
-                done[e] = done[e - 1];
-                done[e - 1] = tmp;
-            }
-        }
-        for (d = 0; d < n_done; d++) {
-            swarm_fw_can_partial_t *t = done[d];
-            outcome_t o;
             drop_transfer(fw, t, false);
             o = finish(fw, h, t->body, need, payload);
             if (o != OUTCOME_RECORD) {
@@ -564,21 +563,20 @@ static void continuation(swarm_fw_t *fw, const header_t *h, const uint8_t *data,
                 }
             } else if (!have_result) {
                 have_result = true;
-                memcpy(result_payload, payload, sizeof payload);
+                memcpy(result, payload, sizeof payload);
             } else {
                 fw->counters.malformed++; /* a second valid record on one frame: only a forger's CRC does that */
             }
         }
         if (have_result) {
-            deliver(fw, h, result_payload);
+            deliver(fw, h, result);
         }
         return;
     }
-    if (slot != NULL && slot->broken) {
+    if (broken_entry(fw, key) != NULL) {
         return; /* this stream's damage is already counted */
     }
-    slot = key_slot(fw, key_of(h), true);
-    mark_broken(slot, now);
+    mark_broken(fw, key, now);
     fw->counters.malformed++; /* out of order, without a first frame, or of the wrong length */
 }
 
@@ -611,6 +609,9 @@ void swarm_fw_receive_can(swarm_fw_t *fw, uint32_t can_id, const uint8_t *data, 
     if (fw->cfg.transport == SWARM_TRANSPORT_MAVLINK) {
         return;
     }
+    now = swarm_hal_millis(fw->cfg.hal);
+    fw->now_ms = now;
+    expire(fw, now); /* whatever the frame: the reference's link expires transfers at every receive */
     if (len > SWARM_CAN_FD_PAYLOAD_BYTES || (!fd && len > SWARM_CAN_CLASSIC_PAYLOAD_BYTES)) {
         fw->counters.malformed++; /* no CAN frame is that long */
         return;
@@ -618,9 +619,6 @@ void swarm_fw_receive_can(swarm_fw_t *fw, uint32_t can_id, const uint8_t *data, 
     if (can_id >= EXTENDED_ID_LIMIT || !passes_filters(fw, can_id)) {
         return;
     }
-    now = swarm_hal_millis(fw->cfg.hal);
-    fw->now_ms = now;
-    expire(fw, now);
     h.type = (uint8_t)((can_id & TYPE_MASK) >> SWARM_CAN_TYPE_SHIFT);
     h.source = (uint8_t)((can_id & SOURCE_MASK) >> SWARM_CAN_SOURCE_SHIFT);
     h.dest = (uint8_t)((can_id & DEST_MASK) >> SWARM_CAN_DEST_SHIFT);

@@ -107,3 +107,32 @@ def test_a_killed_runtime_the_firmware_watchdog_stops_the_wheels_within_half_a_s
     wheels = [e for e in events if e["event"] == "wheels" and e["t_s"] >= stopped[0]["t_s"] - 0.001]
     assert wheels and wheels[0]["left_mps"] == 0.0 and wheels[0]["right_mps"] == 0.0
     assert events[-1]["counters"]["watchdog_stops"] == 1
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["plain", "authenticated"])
+def test_a_can_fd_runtime_endpoint_and_the_c_firmware_understand_each_other(standin_program, processes, tmp_path,
+                                                                           signed):
+    from runtime.links import open_link
+    from runtime.messages import Heartbeat, Role, SensorFrame, WheelCommand
+
+    key = write_key_file(tmp_path / "swarm.key") if signed else None
+    bus = f"can:udp_multicast:239.74.163.2:{free_udp_port()}"
+    fw_log = tmp_path / "fw.jsonl"
+    robot = processes.start(standin_argv(standin_program, ROBOT, bus, key_file=key, fd=True, log=fw_log), "robot")
+    options = {"robot_id": ROBOT, "role": "runtime", "fd": True, **({"signing_key_file": key} if key else {})}
+    frames: list[SensorFrame] = []
+    with open_link(bus, **options) as link:
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:
+            record = link.recv(0.05)
+            if isinstance(record, SensorFrame):
+                frames.append(record)
+                link.send(WheelCommand(ROBOT, record.seq, 0.04, 0.0, 1))
+            elif isinstance(record, Heartbeat):
+                assert record.role is Role.FIRMWARE
+        stats = link.stats.as_dict()
+    processes.stop(robot, signal.SIGTERM)
+    assert len(frames) >= 8 and stats["malformed"] == 0 and stats["rejected"] == 0
+    final = read_jsonl(fw_log)[-1]["counters"]
+    assert final["commands"] >= 7 and final["malformed"] == 0 and final["rejected"] == 0
+    assert final["frames_sent"] >= len(frames)

@@ -88,7 +88,7 @@ def probe(program: Path, config: str, script: Sequence[str]) -> Probed:
 
 @dataclass(frozen=True)
 class Input:
-    """One input of a replay or fuzz corpus: kind 0 datagram, 1 stream bytes, 2 CAN frame, 3 clock."""
+    """One input of a replay or fuzz corpus: kind 0 datagram, 1 stream bytes, 2 CAN frame, 3 clocks, 4 monotonic clock."""
 
     kind: int
     data: bytes
@@ -106,8 +106,9 @@ def can_frame(can_id: int, data: bytes, fd: bool = False) -> Input:
     return Input(2, struct.pack("<IB", can_id, int(fd)) + bytes(data))
 
 
-def advance(ms: int) -> Input:
-    return Input(3, struct.pack("<I", ms))
+def advance(ms: int, *, wall_clock: bool = True) -> Input:
+    """The firmware's clocks advance by ``ms`` (``wall_clock=False``: its monotonic clock only)."""
+    return Input(3 if wall_clock else 4, struct.pack("<I", ms))
 
 
 def write_inputs(path: Path, inputs: Iterable[Input]) -> Path:
