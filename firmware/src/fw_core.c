@@ -12,6 +12,7 @@
 
 static const swarm_fw_transport_t *transport_of(const swarm_fw_t *fw)
 {
+    (void)fw; /* a build with one transport has no choice to make */
 #ifndef SWARM_FW_NO_CAN
     if (fw->cfg.transport != SWARM_TRANSPORT_MAVLINK) {
         return &swarm_fw_can_transport;

@@ -51,7 +51,7 @@ def test_a_watchdog_stop_inside_a_tick_drives_only_the_part_of_it_before_the_sto
 def test_swarm_sil_with_the_c_firmware_drives_every_robot_every_tick(standin_program, used_ports, tmp_path, link,
                                                                        signed):
     n = 3
-    base = free_port_base(n + 1)
+    base = free_port_base(n + 1) + 1  # base .. base + n free: the physics port is the base itself
     used_ports += [base + k for k in range(0, n + 1)]
     key = write_key_file(tmp_path / "swarm.key") if signed else None
     report = run_sil(SilConfig(task="dispersion", n_robots=n, link=link, steps=25, stop_when_settled=False, seed=0,

@@ -24,7 +24,8 @@ from runtime.links.mavlink_codec import MavlinkCodec, SequenceGap
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig
 from runtime.messages import Heartbeat, NeighbourState, RobotStatus, Role, SensorFrame, WheelCommand
 
-__all__ = ["CORPUS_UNIX_S", "PyOutcome", "mavlink_corpus", "python_outcomes", "mutate", "can_corpus"]
+__all__ = ["CORPUS_UNIX_S", "PyOutcome", "mavlink_corpus", "python_outcomes", "mutate", "can_corpus", "FuzzClass",
+           "fuzz_classes", "FuzzResult", "run_fuzz_class"]
 
 #: the wall clock of the corpus and of every firmware that judges it (the C probe's fake HAL starts here)
 CORPUS_UNIX_S = 1_800_000_000.0
@@ -215,3 +216,76 @@ def can_corpus(robot_id: int, key: bytes | None, *, fd: bool, mutations: int = 4
             data = mutate(data, rng, [d for _, d, _ in genuine])[:64]
         frames.append((can_id, data, is_fd))
     return frames
+
+
+# ---- fuzz classes: what the C parsers are fuzzed with (tests/firmware/test_fuzz.py, benchmarks/bench_firmware.py) ----
+@dataclass(frozen=True)
+class FuzzClass:
+    """Inputs of one kind for ``swarm-fw-fuzz fuzz``: its firmware config, its corpus, its share of the run.
+
+    ``nothing_acted_on``: the corpus holds no input the firmware may act on (unsigned or forged
+    input to a firmware with the key): the driver fails if any moves the wheels.
+    """
+
+    name: str
+    config: str
+    corpus: tuple
+    share: float
+    nothing_acted_on: bool = False
+
+
+def fuzz_classes(robot_id: int = 3, key: bytes = bytes(range(32))) -> list[FuzzClass]:
+    """The six classes of the firmware's fuzz run (their shares add up to 1)."""
+    from tests.support.firmware import can_frame, config_text, datagram, stream_bytes
+
+    wrong = bytes(32)
+    unkeyed = mavlink_corpus(robot_id, None, mutations=400)
+    return [
+        FuzzClass("mavlink signed, unsigned+forged only", config_text(robot_id, key=key),
+                  tuple(datagram(d) for d in unkeyed + mavlink_corpus(robot_id, wrong, seed=2)), 0.25, True),
+        FuzzClass("mavlink signed, genuine+mutations", config_text(robot_id, key=key),
+                  tuple(datagram(d) for d in mavlink_corpus(robot_id, key, mutations=400)), 0.25),
+        FuzzClass("mavlink unsigned, datagrams and stream", config_text(robot_id),
+                  tuple(f(d) for d in unkeyed for f in (datagram, stream_bytes)), 0.2),
+        FuzzClass("can authenticated, unauthenticated+forged only", config_text(robot_id, "can", key),
+                  tuple(can_frame(*f) for f in can_corpus(robot_id, None, fd=False)
+                        + can_corpus(robot_id, wrong, fd=False, seed=2)), 0.1, True),
+        FuzzClass("can classic plain", config_text(robot_id, "can"),
+                  tuple(can_frame(*f) for f in can_corpus(robot_id, None, fd=False)), 0.1),
+        FuzzClass("can fd plain", config_text(robot_id, "canfd"),
+                  tuple(can_frame(*f) for f in can_corpus(robot_id, None, fd=True)), 0.1),
+    ]
+
+
+@dataclass(frozen=True)
+class FuzzResult:
+    """One class's run: the driver's summary, its exit code, whether a sanitizer fired, how long it took."""
+
+    name: str
+    inputs: int
+    summary: dict
+    returncode: int
+    crashed: bool
+    stderr: str
+    seconds: float
+
+
+def run_fuzz_class(program, cls: FuzzClass, inputs: int, seed: int, folder) -> FuzzResult:
+    """``swarm-fw-fuzz fuzz`` on one class (any sanitizer finding aborts the driver: a crash)."""
+    import json
+    import subprocess
+    import time
+    from pathlib import Path
+
+    from tests.support.firmware import write_inputs
+
+    path = write_inputs(Path(folder) / f"corpus-{seed}.bin", cls.corpus)
+    argv = [str(program), "fuzz", cls.config, str(path), str(inputs), str(seed)]
+    argv += ["no-commands"] if cls.nothing_acted_on else []
+    started = time.monotonic()
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
+    lines = done.stdout.strip().splitlines()
+    summary = json.loads(lines[-1]) if lines else {}
+    crashed = done.returncode not in (0, 1) or "AddressSanitizer" in done.stderr or "runtime error:" in done.stderr
+    return FuzzResult(cls.name, inputs, summary, done.returncode, crashed, done.stderr[-2000:],
+                      time.monotonic() - started)
