@@ -2,7 +2,8 @@
 #
 #   make                 build/swarm-fw-standin and build/swarm-fw-fuzz (host C compiler)
 #   make fuzz-asan       the fuzzer under AddressSanitizer + UndefinedBehaviorSanitizer
-#   make m4f-size        the library for a Cortex-M4F (arm-none-eabi-gcc), and its size
+#   make m4f-size        the library for a Cortex-M4F (arm-none-eabi-gcc), and its size; the e-puck2
+#                        skeleton port (ports/epuck2) compiled too
 #   make clean
 #
 # The MAVLink C headers are generated into build/mavlink by pymavlink's mavgen from
@@ -22,7 +23,7 @@ STANDIN_SRCS := linux/standin.c linux/standin_links.c linux/physics_port.c linux
 FUZZ_SRCS := fuzz/fuzz_fw.c
 M4F_SRCS := ports/m4f_size/main.c
 
-WARNINGS := -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes -Wmissing-prototypes
+WARNINGS := -pedantic -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes -Wmissing-prototypes
 INCLUDES := -Iinclude -Isrc -isystem $(BUILD)/mavlink
 CFLAGS ?= -O2 -g
 HOST_FLAGS := -std=c99 $(WARNINGS) $(CFLAGS) -D_POSIX_C_SOURCE=200809L $(INCLUDES)
@@ -62,6 +63,7 @@ m4f-size: $(HEADERS) $(SOURCES)
 	$(ARM_CC) $(M4F_FLAGS) -DSWARM_FW_NO_CAN $(LIB_SRCS) $(M4F_SRCS) $(M4F_LINK) -o $(BUILD)/m4f-mavlink.elf -lm
 	$(ARM_CC) $(M4F_FLAGS) -DSWARM_FW_NO_MAVLINK $(LIB_SRCS) $(M4F_SRCS) $(M4F_LINK) -o $(BUILD)/m4f-can.elf -lm
 	$(ARM_CC) $(M4F_FLAGS) $(LIB_SRCS) $(M4F_SRCS) $(M4F_LINK) -o $(BUILD)/m4f-both.elf -lm
+	$(ARM_CC) $(M4F_FLAGS) -c ports/epuck2/hal_epuck2.c -o $(BUILD)/hal_epuck2.o
 	$(ARM_SIZE) $(BUILD)/m4f-mavlink.elf $(BUILD)/m4f-can.elf $(BUILD)/m4f-both.elf
 
 clean:

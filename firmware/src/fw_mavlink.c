@@ -215,7 +215,7 @@ static void note_heading(swarm_fw_t *fw, uint32_t seq, float yaw)
 {
     unsigned k;
     for (k = 0; k < fw->heading_n; k++) { /* a seq noted again replaces its old entry */
-        unsigned at = (fw->heading_next + SWARM_HEADINGS_KEPT - fw->heading_n + k) % SWARM_HEADINGS_KEPT;
+        unsigned at = ((unsigned)fw->heading_next + SWARM_HEADINGS_KEPT - fw->heading_n + k) % SWARM_HEADINGS_KEPT;
         if (fw->heading_seq[at] == seq) {
             fw->heading_yaw[at] = yaw;
             return;

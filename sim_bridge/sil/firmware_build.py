@@ -58,7 +58,7 @@ DIALECT_XML = FIRMWARE_DIR.parent / "runtime" / "links" / "dialect" / "swarm.xml
 #: definitions swarm.xml includes, transitively (shipped inside pymavlink)
 _INCLUDED_XML = ("common.xml", "standard.xml", "minimal.xml")
 #: warnings are errors: the library is C99 and must build clean on every compiler a port uses
-WARNINGS = ("-Wall", "-Wextra", "-Werror", "-Wshadow", "-Wstrict-prototypes", "-Wmissing-prototypes")
+WARNINGS = ("-pedantic", "-Wall", "-Wextra", "-Werror", "-Wshadow", "-Wstrict-prototypes", "-Wmissing-prototypes")
 _BUILD_TIMEOUT_S = 300.0
 
 
