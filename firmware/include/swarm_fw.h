@@ -172,6 +172,7 @@ typedef struct swarm_fw {
     uint32_t paused_until_ms;
     bool reboot_requested;
     bool rx_from_peer;         /* the last receive held a verified frame of this robot's runtime */
+    bool runtime_heard;        /* a verified frame of this robot's runtime arrived since the start */
     uint32_t current_instance;  /* the runtime instance heard last */
     swarm_fw_instance_t instances[SWARM_FW_INSTANCES];
     uint32_t duplicate_ids[SWARM_FW_INSTANCES]; /* instances ever part of a duplicate */
@@ -239,6 +240,9 @@ void swarm_fw_shutdown(swarm_fw_t *fw);
 /* Whether the last receive held a verified frame of this robot's runtime (system = robot id,
  * component 191): a UDP port learns (pins) its reply address only from such a datagram. */
 bool swarm_fw_last_receive_from_runtime(const swarm_fw_t *fw);
+
+/* Whether this robot's runtime was heard since the start (a verified frame of it arrived). */
+bool swarm_fw_runtime_heard(const swarm_fw_t *fw);
 
 /* State, for the port and its logs. */
 const swarm_fw_counters_t *swarm_fw_counters(const swarm_fw_t *fw);

@@ -31,6 +31,7 @@
 #define HEADER_BYTES 8u
 #define WHEELS_BYTES (HEADER_BYTES + 20u)
 #define SENSE_BYTES (HEADER_BYTES + 20u + 4u + 32u)
+#define WHEELS_RUNTIME_HEARD 1u
 #define SENSE_POSE_VALID 1u
 #define SENSE_ALIVE 2u
 #define SENSE_LINK_CUT 4u
@@ -131,7 +132,8 @@ void standin_physics_wheels(standin_t *s)
     put_f32(msg + 12, p->right_mps);
     msg[16] = swarm_fw_status(&s->fw);
     msg[17] = (uint8_t)action;
-    msg[18] = msg[19] = 0u;
+    msg[18] = swarm_fw_runtime_heard(&s->fw) ? WHEELS_RUNTIME_HEARD : 0u; /* flags (uint16 LE) */
+    msg[19] = 0u;
     put_u32(msg + 20, seq);
     put_u32(msg + 24, swarm_fw_counters(&s->fw)->commands);
     (void)send(p->fd, msg, sizeof msg, 0); /* lost: the next one (at the latest the keep-alive) says it again */

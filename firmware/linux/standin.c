@@ -269,7 +269,7 @@ static void start_firmware(standin_t *s, uint64_t signing_floor)
     }
 }
 
-static void log_changes(standin_t *s, uint32_t *commands, uint8_t *status)
+static void log_changes(standin_t *s, uint32_t *commands, uint8_t *status, bool *heard)
 {
     const swarm_fw_counters_t *c = swarm_fw_counters(&s->fw);
     char fields[200];
@@ -283,6 +283,10 @@ static void log_changes(standin_t *s, uint32_t *commands, uint8_t *status)
             standin_log(s, "command", fields);
         }
         *commands = c->commands;
+    }
+    if (swarm_fw_runtime_heard(&s->fw) != *heard) {
+        *heard = swarm_fw_runtime_heard(&s->fw);
+        standin_physics_wheels(s); /* the bridge starts the episode once every robot's runtime is here */
     }
     if (swarm_fw_status(&s->fw) != *status) {
         *status = swarm_fw_status(&s->fw);
@@ -299,6 +303,7 @@ int main(int argc, char **argv)
     struct sigaction sa;
     uint32_t commands = 0, counters_due;
     uint8_t status = SWARM_STATUS_OK;
+    bool heard = false;
 #ifdef __linux__
     if (o.die_with_parent) {
         prctl(PR_SET_PDEATHSIG, SIGTERM); /* a supervisor that dies takes its robots with it */
@@ -359,7 +364,7 @@ int main(int argc, char **argv)
         if (!standin_offline(&s)) {
             swarm_fw_poll(&s.fw); /* a failed robot's firmware does nothing */
         }
-        log_changes(&s, &commands, &status);
+        log_changes(&s, &commands, &status, &heard);
         if (s.reboot) {
             uint64_t floor = swarm_fw_signing_timestamp(&s.fw);
             s.reboot = false;

@@ -339,6 +339,7 @@ static void deliver(swarm_fw_t *fw, const header_t *h, const uint8_t *p)
         fw->counters.rejected++;
         return;
     }
+    fw->runtime_heard = true; /* a command or a runtime heartbeat of this robot: its runtime */
     if (h->type == SWARM_CAN_TYPE_WHEEL_COMMAND) {
         int16_t lin = (int16_t)swarm_fw_get_u16(p + SWARM_CAN_WHEEL_LINEAR_OFFSET);
         int16_t ang = (int16_t)swarm_fw_get_u16(p + SWARM_CAN_WHEEL_ANGULAR_OFFSET);

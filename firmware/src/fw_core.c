@@ -364,3 +364,4 @@ uint32_t swarm_fw_frame_seq(const swarm_fw_t *fw) { return fw->frame_seq; }
 bool swarm_fw_reboot_requested(const swarm_fw_t *fw) { return fw->reboot_requested; }
 uint64_t swarm_fw_signing_timestamp(const swarm_fw_t *fw) { return fw->sign_last_timestamp; }
 bool swarm_fw_last_receive_from_runtime(const swarm_fw_t *fw) { return fw->rx_from_peer; }
+bool swarm_fw_runtime_heard(const swarm_fw_t *fw) { return fw->runtime_heard; }

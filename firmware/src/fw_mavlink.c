@@ -531,6 +531,7 @@ static void decode_frame(swarm_fw_t *fw, const uint8_t *f, size_t n)
     }
     if (sysid == fw->cfg.robot_id && compid == SWARM_COMPONENT_RUNTIME) {
         fw->rx_from_peer = true; /* verified, and from the peer a firmware answers */
+        fw->runtime_heard = true;
     }
     if (sysid == fw->cfg.robot_id && compid == SWARM_COMPONENT_FIRMWARE) {
         fw->counters.echoes++;

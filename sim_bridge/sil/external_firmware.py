@@ -7,6 +7,7 @@ runtime talks to directly over its own link, as to a real robot (firmware in the
 PX4 and ArduPilot SITL run their firmware on the host).  The bridge and the firmware meet at
 the physics port (:mod:`sim_bridge.sil.physics_port`):
 
+* before tick 0 the bridge waits until every firmware heard its runtime (or the join timeout);
 * after each twin step the bridge sends every firmware its robot's SENSE (tick, the twin's
   clock, pose, distances; the robot's failure and a cut link as flags); the firmware sends its
   SensorFrame at once, as the bridge's own emulation does;
@@ -50,6 +51,7 @@ from sim_bridge.sil.physics_port import (
     SENSE_LINK_CUT,
     SENSE_POSE_VALID,
     PhysicsPort,
+    WHEELS_RUNTIME_HEARD,
     Sense,
     Wheels,
     check_physics_port,
@@ -129,6 +131,10 @@ class ExternalFirmware:
             return self._command(self.before_stop), min(1.0, f)
         self._stopped = False
         return self._command(latest), 1.0
+
+    @property
+    def runtime_heard(self) -> bool:
+        return self.latest is not None and bool(self.latest.flags & WHEELS_RUNTIME_HEARD)
 
     def summary(self, address: str) -> dict[str, Any]:
         latest = self.latest
@@ -226,29 +232,25 @@ class ExternalFirmwareBridge:
         return self.summary()
 
     def _join(self) -> None:
-        """Before tick 0: tick 0's SENSE every tau, until every firmware applies its runtime's commands.
+        """Before tick 0: wait until every robot's firmware heard its runtime (or the join timeout).
 
-        The twin does not move meanwhile; a firmware that applied a command has a runtime acting
-        on its frames, so the episode starts with every robot driven (or after the join timeout).
+        As the emulating bridge waits for each runtime's hello: the firmware says it in its
+        WHEELS (:data:`~sim_bridge.sil.physics_port.WHEELS_RUNTIME_HEARD`).  The twin sends no
+        SENSE meanwhile, so each runtime's first frame is tick 0's, as in the emulated run.
         """
-        tau = self.contract.tau_s
         deadline = time.monotonic() + self.bridge.join_timeout_s
-        next_sense = time.monotonic()
         while not self._stop.is_set():
-            if all(r.latest is not None and r.latest.commands > 0 for r in self._robots):
+            if all(r.runtime_heard for r in self._robots):
                 log.info("all %d robots joined", len(self._robots))
                 return
             now = time.monotonic()
             if now >= deadline:
-                missing = [r.robot_id for r in self._robots if r.latest is None or r.latest.commands == 0]
+                missing = [r.robot_id for r in self._robots if not r.runtime_heard]
                 if self.bridge.join_timeout_s > 0:
-                    log.warning("starting without robots %s (not driven within %.1f s)", missing,
+                    log.warning("starting without robots %s (no runtime heard within %.1f s)", missing,
                                 self.bridge.join_timeout_s)
                 return
-            if now >= next_sense:
-                self._send_senses()
-                next_sense = now + tau
-            self._pump(min(next_sense, deadline) - now)
+            self._pump(min(0.05, deadline - now))
 
     def _live(self, tick: int) -> np.ndarray:
         assert self.env is not None

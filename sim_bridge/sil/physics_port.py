@@ -16,14 +16,15 @@ little-endian, no padding, on the bridge's loopback port (:data:`DEFAULT_PHYSICS
 type   direction                body after the 8-byte header (``SWPP``, version, type, robot id, 0)
 ====== ======================== ==============================================================
 HELLO  firmware -> bridge       none: "robot id is here" (sent at start and every second)
-WHEELS firmware -> bridge       left, right (float32 m/s), status (uint8), action (int8), 0 (uint16),
-                                command seq (uint32), commands applied (uint32)
+WHEELS firmware -> bridge       left, right (float32 m/s), status (uint8), action (int8), flags
+                                (uint16), command seq (uint32), commands applied (uint32)
 SENSE  bridge -> firmware       tick (uint32), time (uint32 ms of the twin's clock), x, y, yaw
                                 (float32), flags (uint8), 0 (3 bytes), 8 distances (float32 m, inf =
                                 nothing within range)
 ====== ======================== ==============================================================
 
-SENSE flags: :data:`SENSE_POSE_VALID`, :data:`SENSE_ALIVE` (the twin robot works: a failed robot's
+WHEELS flags: :data:`WHEELS_RUNTIME_HEARD` (the firmware heard its robot's runtime: a
+verified frame of it arrived).  SENSE flags: :data:`SENSE_POSE_VALID`, :data:`SENSE_ALIVE` (the twin robot works: a failed robot's
 firmware falls silent), :data:`SENSE_LINK_CUT` (fault injection: the firmware's own link carries
 nothing), :data:`SENSE_EPISODE_OVER` (the firmware shuts down).  The bridge learns each robot's
 address from its HELLO or WHEELS; a datagram that is no message of this format is counted and
@@ -53,6 +54,7 @@ __all__ = [
     "SENSE_ALIVE",
     "SENSE_LINK_CUT",
     "SENSE_EPISODE_OVER",
+    "WHEELS_RUNTIME_HEARD",
     "Wheels",
     "Sense",
     "encode_sense",
@@ -69,6 +71,7 @@ MAGIC = b"SWPP"
 VERSION = 1
 HELLO, WHEELS, SENSE = 1, 2, 3
 SENSE_POSE_VALID, SENSE_ALIVE, SENSE_LINK_CUT, SENSE_EPISODE_OVER = 1, 2, 4, 8
+WHEELS_RUNTIME_HEARD = 1
 
 _HEADER = struct.Struct("<4sBBBB")
 _WHEELS = struct.Struct("<ffBbHII")
@@ -87,6 +90,7 @@ class Wheels:
     action: int
     command_seq: int
     commands: int
+    flags: int = 0
 
 
 @dataclass(frozen=True)
@@ -110,8 +114,8 @@ def encode_hello(robot_id: int) -> bytes:
 
 
 def encode_wheels(w: Wheels) -> bytes:
-    return _header(WHEELS, w.robot_id) + _WHEELS.pack(w.left_mps, w.right_mps, w.status, w.action, 0, w.command_seq,
-                                                       w.commands)
+    return _header(WHEELS, w.robot_id) + _WHEELS.pack(w.left_mps, w.right_mps, w.status, w.action, w.flags,
+                                                       w.command_seq, w.commands)
 
 
 def encode_sense(s: Sense) -> bytes:
@@ -129,10 +133,10 @@ def decode(data: bytes) -> tuple[int, int, Wheels | Sense | None]:
     if kind == HELLO and not body:
         return kind, robot_id, None
     if kind == WHEELS and len(body) == _WHEELS.size:
-        left, right, status, action, _, seq, commands = _WHEELS.unpack(body)
+        left, right, status, action, flags, seq, commands = _WHEELS.unpack(body)
         if not (math.isfinite(left) and math.isfinite(right)):
             raise ValueError("wheel speeds must be finite")
-        return kind, robot_id, Wheels(robot_id, left, right, status, action, seq, commands)
+        return kind, robot_id, Wheels(robot_id, left, right, status, action, seq, commands, flags)
     if kind == SENSE and len(body) == _SENSE.size:
         f = _SENSE.unpack(body)
         return kind, robot_id, Sense(robot_id, f[0], f[1], (f[2], f[3], f[4]), f[5], tuple(f[6:14]))

@@ -25,7 +25,7 @@ TAU = 0.2
 def test_physics_port_messages_round_trip():
     sense = Sense(3, 17, 3400, (1.0, -2.5, 0.75), SENSE_ALIVE, (0.125, math.inf, 0.5, 0.0, 0.25, 0.375, 0.0625, 2.0))
     assert decode(encode_sense(sense)) == (3, 3, sense)  # float32 values: exact
-    wheels = Wheels(3, 0.015625, 0.0625, 0, 3, 17, 42)
+    wheels = Wheels(3, 0.015625, 0.0625, 0, 3, 17, 42, flags=1)
     kind, robot, back = decode(encode_wheels(wheels))
     assert (kind, robot, back) == (2, 3, wheels)
     with pytest.raises(ValueError):
