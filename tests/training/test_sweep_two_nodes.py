@@ -22,7 +22,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(sys.platform != "linux", reason="process cleanup reads /proc")]
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(sys.platform != "linux", reason="the cleanup reads /proc")]
 
 BIN = Path(sys.executable).parent
 
@@ -33,18 +33,31 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _processes_using(marker: str) -> list[int]:
-    """Pids whose command line names ``marker`` (this cluster's temp folder); not ours."""
+def _session_members(sessions: set[int]) -> list[int]:
+    """Live (not zombie) processes whose session is one of ``sessions``.
+
+    Each ``ray start`` runs in a session of its own; every daemon and worker it starts inherits it
+    (they rename themselves -- ``ray::DashboardAgent`` -- so their command lines say nothing).
+    """
     pids = []
     for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+        if not entry.name.isdigit():
             continue
         try:
-            if marker in (entry / "cmdline").read_bytes().decode(errors="replace"):
-                pids.append(int(entry.name))
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
         except OSError:
             continue
+        if fields[0] != "Z" and int(fields[3]) in sessions:
+            pids.append(int(entry.name))
     return pids
+
+
+def _ray_start(args: list[str], env: dict[str, str], sessions: set[int]) -> None:
+    proc = subprocess.Popen([str(BIN / "ray"), "start", *args], start_new_session=True, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sessions.add(proc.pid)
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, output[-2000:]
 
 
 @pytest.fixture
@@ -54,22 +67,22 @@ def two_node_cluster():
     port = _free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     common = ["--num-cpus", "1", "--temp-dir", temp_dir, "--object-store-memory", str(80 * 1024 * 1024)]
+    sessions: set[int] = set()
     try:
-        subprocess.run([str(BIN / "ray"), "start", "--head", "--port", str(port), "--include-dashboard=false",
-                        "--disable-usage-stats", *common], check=True, capture_output=True, env=env, timeout=120)
-        subprocess.run([str(BIN / "ray"), "start", "--address", f"127.0.0.1:{port}", *common],
-                       check=True, capture_output=True, env=env, timeout=120)
+        _ray_start(["--head", "--port", str(port), "--include-dashboard=false", "--disable-usage-stats", *common],
+                   env, sessions)
+        _ray_start(["--address", f"127.0.0.1:{port}", *common], env, sessions)
         yield f"127.0.0.1:{port}"
     finally:
         # `ray stop` would stop every Ray of this machine; stop only this cluster's processes
         for sig in (signal.SIGTERM, signal.SIGKILL):
-            for pid in _processes_using(temp_dir):
+            for pid in _session_members(sessions):
                 try:
                     os.kill(pid, sig)
                 except OSError:
                     pass
             deadline = time.monotonic() + 10
-            while _processes_using(temp_dir) and time.monotonic() < deadline:
+            while _session_members(sessions) and time.monotonic() < deadline:
                 time.sleep(0.2)
         shutil.rmtree(temp_dir, ignore_errors=True)
 
