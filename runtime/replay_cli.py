@@ -109,12 +109,18 @@ def main(argv: list[str] | None = None) -> int:
             log_file = open(check_output_path(args.log), "w", buffering=1, encoding="utf-8")
         except OSError as exc:
             raise ConfigError(f"cannot write --log {args.log}: {exc.strerror or exc}") from None
-    if not args.verbose:  # the replayed runtime's own warnings repeat what the recorded run already did
-        for robot_id in robots:
-            logging.getLogger(f"runtime.robot{robot_id}").setLevel(logging.ERROR)
+    # the replayed runtime's own warnings repeat what the recorded run already did; the levels
+    # are put back afterwards (loggers are process-wide: a caller in the same process keeps its own)
+    quietened = {} if args.verbose else {
+        robot_id: logging.getLogger(f"runtime.robot{robot_id}") for robot_id in robots}
+    previous_levels = {robot_id: logger.level for robot_id, logger in quietened.items()}
+    for logger in quietened.values():
+        logger.setLevel(logging.ERROR)
     try:
         results = [replay_robot(recording, robot_id, policy, settings, tick_log=log_file) for robot_id in robots]
     finally:
+        for robot_id, logger in quietened.items():
+            logger.setLevel(previous_levels[robot_id])
         if log_file is not None:
             with contextlib.suppress(OSError):
                 log_file.close()
