@@ -18,8 +18,9 @@ Sections (``--only NAME``, several allowed; default all):
   crashes (any sanitizer finding aborts the driver) and inputs that left no count;
 * ``sil``: dispersion with 7 robots, real time, the shipped policy, seeds ``--seeds``: every
   robot the C firmware (``swarm-sil --firmware c``) against the Python-emulated firmware
-  (``swarm-sil``), final D_T/n of each and the relative difference of their means (the goal:
-  within 10 %), and the lockstep emulated run as the deterministic reference.
+  (``swarm-sil``: the bridge's radio; and with the runtimes on a multicast neighbour link, as
+  the C firmware's runs have them), final D_T/n of each and the relative difference of their
+  means (the goal: within 10 %), and the lockstep emulated run as the deterministic reference.
 
 Usage::
 
@@ -177,9 +178,13 @@ def bench_sil(args: argparse.Namespace) -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     print(f"== dispersion, 7 robots, the shipped policy, real time: every robot the C firmware vs the Python "
           f"emulation, seeds {seeds} ({_load()})")
-    results: dict[str, list[float]] = {"c": [], "emulated": [], "lockstep": []}
+    results: dict[str, list[float]] = {"c": [], "emulated": [], "emulated-mcast": [], "lockstep": []}
     for seed in seeds:
-        for name, kw in (("c", dict(firmware="c")), ("emulated", {}), ("lockstep", dict(lockstep=True))):
+        # emulated-mcast: the emulation with the runtimes on a multicast neighbour link, as the C firmware's
+        # runs have them (no bridge radio): what differs from "c" is then only the firmware
+        mcast = f"mavlink:mcast:239.255.74.{seed + 1}:{free_port_base(1) + 1}"
+        for name, kw in (("c", dict(firmware="c")), ("emulated", {}), ("emulated-mcast", dict(neighbour_link=mcast)),
+                         ("lockstep", dict(lockstep=True))):
             base = free_port_base(8) + 1  # base .. base + 7 free: the C firmware's physics port is the base itself
             t0 = time.monotonic()
             report = run_sil(SilConfig(task="dispersion", n_robots=7, steps=300, seed=seed, port_base=base, **kw))
@@ -189,9 +194,11 @@ def bench_sil(args: argparse.Namespace) -> None:
                   f"{s['final_discrepancy_per_robot']:6.3f} ({s['end_reason']} after {s['steps']} ticks, "
                   f"answered min {min(s['answered']) if s['answered'] else 0}/7, ok {report.ok}, "
                   f"{time.monotonic() - t0:.0f} s)")
-    c, em = statistics.mean(results["c"]), statistics.mean(results["emulated"])
-    print(f"  mean final D_T/n: C firmware {c:.3f}, Python emulation {em:.3f}, lockstep emulation "
-          f"{statistics.mean(results['lockstep']):.3f}; C vs emulation {100 * (c - em) / em:+.1f} %")
+    means = {name: statistics.mean(values) for name, values in results.items()}
+    c = means["c"]
+    print("  mean final D_T/n: " + ", ".join(f"{name} {value:.3f}" for name, value in means.items()))
+    for other in ("emulated", "emulated-mcast"):
+        print(f"  C firmware vs {other}: {100 * (c - means[other]) / means[other]:+.1f} % (goal: within 10 %)")
 
 
 SECTIONS = {"size": bench_size, "watchdog": bench_watchdog, "fuzz": bench_fuzz, "sil": bench_sil}

@@ -6,7 +6,7 @@
  *   ADDRESS: mavlink:udpin:HOST:PORT (listen, as a robot's radio), mavlink:udpout:HOST:PORT,
  *            can:udp_multicast:GROUP:PORT (python-can's wire format; --fd for CAN FD frames)
  *
- * Exit codes: 0 stopped by SIGTERM/SIGINT (wheels stopped first), 2 a refused argument (one
+ * Exit codes: 0 stopped by SIGTERM/SIGINT (wheels stopped and SHUTDOWN said first), 2 a refused argument (one
  * line "swarm-fw-standin: error: ..." on stderr), 1 an internal error.
  *
  * --log FILE appends JSON lines: start, pinned, command, wheels, status, reboot, shutdown,
@@ -378,7 +378,9 @@ int main(int argc, char **argv)
             counters_due = standin_now_ms() + COUNTERS_PERIOD_MS;
         }
     }
-    swarm_hal_set_wheels(&s, 0.0f, 0.0f); /* a stand-in robot that stops leaves its wheels still */
+    if (swarm_fw_status(&s.fw) != SWARM_STATUS_SHUTDOWN) {
+        swarm_fw_shutdown(&s.fw); /* a robot that powers down stops its wheels and tells its runtime */
+    }
     log_counters(&s, "exit");
     if (s.log != NULL) {
         fclose(s.log);

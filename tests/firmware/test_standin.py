@@ -136,3 +136,16 @@ def test_a_can_fd_runtime_endpoint_and_the_c_firmware_understand_each_other(stan
     final = read_jsonl(fw_log)[-1]["counters"]
     assert final["commands"] >= 7 and final["malformed"] == 0 and final["rejected"] == 0
     assert final["frames_sent"] >= len(frames)
+
+
+def test_a_stand_in_robot_that_powers_down_tells_its_runtime_which_stops_and_exits_0(
+        standin_program, processes, tmp_path, forward_model):
+    fw_link, rt_link = _links("mavlink")
+    fw_log, rt_log = tmp_path / "fw.jsonl", tmp_path / "rt.jsonl"
+    robot = processes.start(standin_argv(standin_program, ROBOT, fw_link, log=fw_log), "robot")
+    runtime = _runtime(processes, "runtime", forward_model, rt_link, rt_log, None)
+    _wait_for(lambda: sum(e["event"] == "command" for e in read_jsonl(fw_log)) >= 3, 60, "3 commands")
+    assert processes.stop(robot, signal.SIGTERM) == 0
+    assert runtime.wait(10) == 0, processes.output("runtime")
+    events = [line.get("event") for line in read_jsonl(rt_log)]
+    assert "firmware_shutdown" in events and events[-1] == "exit"
