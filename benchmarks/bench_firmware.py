@@ -18,9 +18,9 @@ Sections (``--only NAME``, several allowed; default all):
   crashes (any sanitizer finding aborts the driver) and inputs that left no count;
 * ``sil``: dispersion with 7 robots, real time, the shipped policy, seeds ``--seeds``: every
   robot the C firmware (``swarm-sil --firmware c``) against the Python-emulated firmware
-  (``swarm-sil``: the bridge's radio; and with the runtimes on a multicast neighbour link, as
-  the C firmware's runs have them), final D_T/n of each and the relative difference of their
-  means (the goal: within 10 %), and the lockstep emulated run as the deterministic reference.
+  (``swarm-sil``), both with the twin as the radio, final D_T/n of each and the relative
+  difference of their means (the goal: within 10 %), and the lockstep emulated run as the
+  deterministic reference.
 
 Usage::
 
@@ -178,13 +178,9 @@ def bench_sil(args: argparse.Namespace) -> None:
     seeds = [int(s) for s in args.seeds.split(",")]
     print(f"== dispersion, 7 robots, the shipped policy, real time: every robot the C firmware vs the Python "
           f"emulation, seeds {seeds} ({_load()})")
-    results: dict[str, list[float]] = {"c": [], "emulated": [], "emulated-mcast": [], "lockstep": []}
+    results: dict[str, list[float]] = {"c": [], "emulated": [], "lockstep": []}
     for seed in seeds:
-        # emulated-mcast: the emulation with the runtimes on a multicast neighbour link, as the C firmware's
-        # runs have them (no bridge radio): what differs from "c" is then only the firmware
-        mcast = f"mavlink:mcast:239.255.74.{seed + 1}:{free_port_base(1) + 1}"
-        for name, kw in (("c", dict(firmware="c")), ("emulated", {}), ("emulated-mcast", dict(neighbour_link=mcast)),
-                         ("lockstep", dict(lockstep=True))):
+        for name, kw in (("c", dict(firmware="c")), ("emulated", {}), ("lockstep", dict(lockstep=True))):
             base = free_port_base(8) + 1  # base .. base + 7 free: the C firmware's physics port is the base itself
             t0 = time.monotonic()
             report = run_sil(SilConfig(task="dispersion", n_robots=7, steps=300, seed=seed, port_base=base, **kw))
@@ -197,8 +193,9 @@ def bench_sil(args: argparse.Namespace) -> None:
     means = {name: statistics.mean(values) for name, values in results.items()}
     c = means["c"]
     print("  mean final D_T/n: " + ", ".join(f"{name} {value:.3f}" for name, value in means.items()))
-    for other in ("emulated", "emulated-mcast"):
-        print(f"  C firmware vs {other}: {100 * (c - means[other]) / means[other]:+.1f} % (goal: within 10 %)")
+    print(f"  C firmware vs emulated: {100 * (c - means['emulated']) / means['emulated']:+.1f} % (goal: within 10 %); "
+          f"runs that ended at the same tick with the same D_T/n (to 1e-9): "
+          f"{sum(abs(a - b) < 1e-9 for a, b in zip(results['c'], results['emulated']))} of {len(seeds)}")
 
 
 SECTIONS = {"size": bench_size, "watchdog": bench_watchdog, "fuzz": bench_fuzz, "sil": bench_sil}

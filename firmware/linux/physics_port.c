@@ -6,6 +6,11 @@
  * emulation does.  Whenever the firmware sets its wheels this end sends WHEELS.  The layout's
  * one home is sim_bridge/sil/physics_port.py (docs/firmware.md, "The physics port").
  *
+ * With SENSE_RADIO the twin is also the radio: what the runtime broadcasts on the firmware link
+ * (NeighbourStates, which the firmware ignores) goes to the bridge in RADIO messages, and what the
+ * bridge's radio delivers to this robot comes back in RADIO messages, sent on to the runtime as
+ * it is -- a robot's radio modem, played by the stand-in's HAL, not by the firmware library.
+ *
  * Without it (a robot alone on a bench): nothing is within sensor range and the pose integrates
  * the wheel speeds (a differential drive), so a runtime driving it sees it move and stop.
  */
@@ -28,6 +33,7 @@
 #define HELLO 1u
 #define WHEELS 2u
 #define SENSE 3u
+#define RADIO 4u
 #define HEADER_BYTES 8u
 #define WHEELS_BYTES (HEADER_BYTES + 20u)
 #define SENSE_BYTES (HEADER_BYTES + 20u + 4u + 32u)
@@ -36,6 +42,7 @@
 #define SENSE_ALIVE 2u
 #define SENSE_LINK_CUT 4u
 #define SENSE_EPISODE_OVER 8u
+#define SENSE_RADIO 16u
 #define HELLO_PERIOD_MS 1000u
 #define KEEPALIVE_PERIOD_MS 1000u
 
@@ -140,40 +147,61 @@ void standin_physics_wheels(standin_t *s)
     p->keepalive_due_ms = standin_now_ms() + KEEPALIVE_PERIOD_MS;
 }
 
+static void take_sense(standin_t *s, const uint8_t *msg)
+{
+    standin_physics_t *p = &s->physics;
+    unsigned k;
+    bool was_over = p->heard && (p->flags & SENSE_EPISODE_OVER);
+    p->heard = true;
+    p->tick = get_u32(msg + 8);
+    p->pose.time_ms = get_u32(msg + 12);
+    p->pose.x_m = get_f32(msg + 16);
+    p->pose.y_m = get_f32(msg + 20);
+    p->pose.yaw_rad = get_f32(msg + 24);
+    p->flags = msg[28];
+    p->pose_valid = (p->flags & SENSE_POSE_VALID) != 0;
+    for (k = 0; k < SWARM_N_SENSORS; k++) {
+        p->distances[k] = get_f32(msg + 32 + 4 * k);
+    }
+    if ((p->flags & SENSE_EPISODE_OVER) && !was_over) {
+        swarm_fw_shutdown(&s->fw);
+        standin_log(s, "shutdown", "\"reason\":\"episode over\"");
+    }
+    if (!standin_offline(s) && swarm_fw_status(&s->fw) != SWARM_STATUS_SHUTDOWN) {
+        swarm_fw_sample_ready(&s->fw); /* the sensors of this tick: its frame now */
+    }
+}
+
 void standin_physics_receive(standin_t *s)
 {
     standin_physics_t *p = &s->physics;
-    uint8_t msg[256];
+    uint8_t msg[HEADER_BYTES + SWARM_MAVLINK_MAX_DATAGRAM_BYTES];
     ssize_t n;
     if (p->fd < 0) {
         return;
     }
     while ((n = recv(p->fd, msg, sizeof msg, MSG_DONTWAIT)) >= 0) {
-        unsigned k;
-        bool was_over = p->heard && (p->flags & SENSE_EPISODE_OVER);
-        if ((size_t)n != SENSE_BYTES || memcmp(msg, "SWPP", 4) != 0 || msg[4] != 1u || msg[5] != SENSE ||
-            msg[6] != s->robot_id) {
+        if ((size_t)n < HEADER_BYTES || memcmp(msg, "SWPP", 4) != 0 || msg[4] != 1u || msg[6] != s->robot_id) {
             continue; /* not for this robot */
         }
-        p->heard = true;
-        p->tick = get_u32(msg + 8);
-        p->pose.time_ms = get_u32(msg + 12);
-        p->pose.x_m = get_f32(msg + 16);
-        p->pose.y_m = get_f32(msg + 20);
-        p->pose.yaw_rad = get_f32(msg + 24);
-        p->flags = msg[28];
-        p->pose_valid = (p->flags & SENSE_POSE_VALID) != 0;
-        for (k = 0; k < SWARM_N_SENSORS; k++) {
-            p->distances[k] = get_f32(msg + 32 + 4 * k);
-        }
-        if ((p->flags & SENSE_EPISODE_OVER) && !was_over) {
-            swarm_fw_shutdown(&s->fw);
-            standin_log(s, "shutdown", "\"reason\":\"episode over\"");
-        }
-        if (!standin_offline(s) && swarm_fw_status(&s->fw) != SWARM_STATUS_SHUTDOWN) {
-            swarm_fw_sample_ready(&s->fw); /* the sensors of this tick: its frame now */
+        if (msg[5] == SENSE && (size_t)n == SENSE_BYTES) {
+            take_sense(s, msg);
+        } else if (msg[5] == RADIO && !standin_offline(s) && s->link.kind != LINK_CAN_UDP) {
+            (void)standin_link_send(s, msg + HEADER_BYTES, (size_t)n - HEADER_BYTES); /* relays, to the runtime */
         }
     }
+}
+
+void standin_physics_radio_out(standin_t *s, const uint8_t *datagram, size_t n)
+{
+    standin_physics_t *p = &s->physics;
+    uint8_t msg[HEADER_BYTES + SWARM_MAVLINK_MAX_DATAGRAM_BYTES];
+    if (p->fd < 0 || !(p->flags & SENSE_RADIO) || n > SWARM_MAVLINK_MAX_DATAGRAM_BYTES) {
+        return;
+    }
+    header(msg, RADIO, s->robot_id);
+    memcpy(msg + HEADER_BYTES, datagram, n);
+    (void)send(p->fd, msg, HEADER_BYTES + n, 0);
 }
 
 void standin_physics_tick(standin_t *s)

@@ -69,6 +69,8 @@ int standin_physics_open(standin_physics_t *p, const char *address, char *error,
 void standin_physics_receive(standin_t *s); /* SENSE messages: new sensing, a frame each tick */
 void standin_physics_tick(standin_t *s);    /* HELLO until heard, WHEELS keep-alive, own physics */
 void standin_physics_wheels(standin_t *s);  /* tell the bridge what the wheels were set to */
+/* SIL radio: hand the bridge a datagram of the runtime's that held traffic for its neighbours */
+void standin_physics_radio_out(standin_t *s, const uint8_t *datagram, size_t n);
 /* Whether the robot's link carries nothing: its twin robot failed, or the bridge cut the link. */
 bool standin_offline(const standin_t *s);
 

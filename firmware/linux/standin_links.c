@@ -161,10 +161,19 @@ void standin_link_receive(standin_t *s)
             }
             continue;
         }
-        /* a datagram longer than the limit was read only in part: the library drops it unread */
-        swarm_fw_receive_datagram(&s->fw, buf, (size_t)n > RECEIVE_BUFFER ? RECEIVE_BUFFER : (size_t)n);
-        if (link->kind == LINK_MAVLINK_UDPIN && swarm_fw_last_receive_from_runtime(&s->fw)) {
-            pin(s, &from);
+        {
+            uint32_t ignored = swarm_fw_counters(&s->fw)->ignored;
+            /* a datagram longer than the limit was read only in part: the library drops it unread */
+            swarm_fw_receive_datagram(&s->fw, buf, (size_t)n > RECEIVE_BUFFER ? RECEIVE_BUFFER : (size_t)n);
+            if (swarm_fw_last_receive_from_runtime(&s->fw)) {
+                if (link->kind == LINK_MAVLINK_UDPIN) {
+                    pin(s, &from);
+                }
+                if (swarm_fw_counters(&s->fw)->ignored != ignored) {
+                    /* the runtime's broadcasts, which a firmware ignores: the SIL radio's */
+                    standin_physics_radio_out(s, buf, (size_t)n);
+                }
+            }
         }
     }
 }

@@ -10,11 +10,12 @@ stand-in robot process (``swarm-fw-standin``, built from ``firmware/`` on first 
   robot's bus), signed with the run's key when there is one;
 * the C firmware gets its robot's sensing from the twin and gives it its wheel speeds over the
   physics port, which is ``127.0.0.1:port_base`` (the layout's base port, which no robot uses);
-* the runtimes hear each other on a neighbour link of their own (an IPv4 multicast group on a
-  free port unless ``neighbour_link`` names one): the bridge is on no robot's link.
+* the radio: on MAVLink the twin's, through the physics port (the firmware hands over what its
+  runtime broadcasts and sends on what the radio delivers), so the fault profile's message
+  faults apply as with the emulated firmware; on CAN the runtimes hear each other on a neighbour
+  link of their own (an IPv4 multicast group on a free port unless ``neighbour_link`` names one).
 
-Real time only, and no message faults (the bridge's radio is not in the loop); robot failures
-and ``cut_links`` reach the firmware as physics-port flags.  :func:`merge_firmware_counters`
+Real time only; robot failures and ``cut_links`` reach the firmware as physics-port flags.  :func:`merge_firmware_counters`
 puts each C firmware's own link counters (from its log) into the bridge summary's robots.
 """
 
@@ -52,7 +53,7 @@ def prepare(config: "SilConfig") -> "SilConfig":
     if any(value for value in (config.record, config.live_view, config.mcap, config.gcs)):
         raise ConfigError("--record, --live-view, --mcap and --gcs watch the links the bridge plays; with "
                           "--firmware c it plays none")
-    if config.neighbour_link is None:
+    if config.neighbour_link is None and config.link != "mavlink":
         from sim_bridge.sil.launcher import free_port_base
 
         group = _NEIGHBOUR_GROUP.format(random.randint(1, 254))

@@ -125,8 +125,8 @@ def _sim_parser() -> argparse.ArgumentParser:
                    help="the runtimes have a neighbour link of their own: relay nothing (real time only)")
     p.add_argument("--firmware", choices=("emulated", "external"), default="emulated",
                    help="emulated (default): the bridge plays every robot's firmware; external: firmware processes "
-                        "(the C firmware's swarm-fw-standin --physics) get their robots' physics from the twin over "
-                        "the physics port and talk to the runtimes themselves (real time, no relay)")
+                        "(the C firmware's swarm-fw-standin --physics) get their robots' physics, and on MAVLink the "
+                        "radio, from the twin over the physics port and talk to the runtimes themselves (real time)")
     p.add_argument("--physics-port", type=int, default=None, metavar="P",
                    help="--firmware external: the physics port on 127.0.0.1 (default 14590)")
     from sim_bridge.sil.views import add_view_options
@@ -164,8 +164,7 @@ def sim_main(argv: list[str] | None = None) -> int:
             lockstep=args.lockstep, faults=args.faults, seed=args.seed, max_steps=args.steps,
             stop_when_settled=not args.no_settle_stop, answer_timeout_s=args.answer_timeout_s,
             join_timeout_s=60.0 if args.join_timeout_s is None else args.join_timeout_s,
-            signing_key=key, cut_links=tuple(args.cut_link), record=args.record,
-            relay=not args.no_relay and args.firmware == "emulated",
+            signing_key=key, cut_links=tuple(args.cut_link), record=args.record, relay=not args.no_relay,
             listen_host=SIL_HOST if args.listen is None else args.listen,
         )
         require_signing([config.plan.bridge_address(k) for k in range(1, config.n_robots + 1)], signed=key is not None,
@@ -282,8 +281,8 @@ def _sil_parser() -> argparse.ArgumentParser:
                    help="allow the bridge's unsigned links on an address other machines can reach (--listen; loud warning)")
     p.add_argument("--firmware", choices=("emulated", "c"), default="emulated",
                    help="emulated (default): the bridge plays every robot's firmware; c: the reference C firmware "
-                        "runs for each robot (built from firmware/ with the host C compiler), the twin only keeps the "
-                        "physics (real time, the runtimes on a neighbour link of their own)")
+                        "runs for each robot (built from firmware/ with the host C compiler), the twin keeps the "
+                        "physics and the radio (real time; on CAN the runtimes get a neighbour link of their own)")
     p.add_argument("--timeout-s", type=float, default=None, metavar="S", help="wall-clock limit of the whole run")
     p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep every process's logs in DIR")
     from sim_bridge.sil.views import add_view_options

@@ -18,9 +18,16 @@ the physics port (:mod:`sim_bridge.sil.physics_port`):
   the tick, the speeds before the stop drive the fraction of the tick before it, as the
   emulation's watchdog does.
 
+* the radio: on MAVLink the twin stays the radio (:class:`RadioOverPhysicsPort`).  A runtime
+  without a neighbour link broadcasts its NeighbourState on its firmware link, as in every SIL
+  run; its firmware hands what it cannot use to the bridge (RADIO), the bridge's
+  :class:`~sim_bridge.sil.radio.Radio` applies the fault profile's loss, range and latency, and
+  the firmware sends each relay on to its runtime unchanged -- so a run differs from the
+  emulated one only by its firmware.  On CAN (or with ``--no-relay``) the runtimes use a
+  neighbour link of their own and the bridge relays nothing.
+
 Real time only: the firmware runs on its own clock (lockstep rounds would need the firmware to
-take part in the round handshake).  The runtimes talk to each other on a neighbour link of their
-own (the bridge is on no robot's link, so it relays nothing and applies no message faults).
+take part in the round handshake).
 """
 
 from __future__ import annotations
@@ -39,17 +46,20 @@ import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
-from runtime.messages import RobotStatus, WheelCommand
+from runtime.messages import NeighbourState, Record, RobotStatus, WheelCommand
 from sim_bridge.sil.config import BridgeConfig
 from sim_bridge.sil.firmware import CommandSnap
 from sim_bridge.sil.observe import BridgeObservers
+from sim_bridge.sil.radio import Radio
 from sim_bridge.sil.physics_port import (
     DEFAULT_PHYSICS_PORT,
     HELLO,
+    RADIO,
     SENSE_ALIVE,
     SENSE_EPISODE_OVER,
     SENSE_LINK_CUT,
     SENSE_POSE_VALID,
+    SENSE_RADIO,
     PhysicsPort,
     WHEELS_RUNTIME_HEARD,
     Sense,
@@ -60,7 +70,8 @@ from sim_bridge.sil.summary import EpisodeRecord, TickReport
 from sim_bridge.world.env import SwarmEnv
 from sim_bridge.world.faults import load_fault_profile
 
-__all__ = ["ExternalFirmwareConfig", "ExternalFirmware", "ExternalFirmwareBridge", "external_bridge"]
+__all__ = ["ExternalFirmwareConfig", "ExternalFirmware", "RadioOverPhysicsPort", "ExternalFirmwareBridge",
+           "external_bridge"]
 
 log = logging.getLogger(__name__)
 
@@ -81,9 +92,9 @@ class ExternalFirmwareConfig:
         if self.bridge.lockstep:
             raise ConfigError("--firmware external runs in real time: the firmware keeps its own clock "
                               "(drop --lockstep)")
-        if self.bridge.relay:
-            raise ConfigError("with --firmware external the bridge is on no robot's link: the runtimes need a "
-                              "neighbour link of their own (--no-relay / --neighbour-link)")
+        if self.bridge.relay and self.bridge.plan.scheme != "mavlink":
+            raise ConfigError("with --firmware external on CAN the twin's radio cannot ride the physics port: the "
+                              "runtimes need a neighbour link of their own (--no-relay / --neighbour-link)")
 
 
 @dataclass
@@ -154,6 +165,42 @@ class ExternalFirmware:
         }
 
 
+class RadioOverPhysicsPort:
+    """The twin's radio for external firmware on MAVLink (see the module docstring).
+
+    One bridge-side :class:`~runtime.links.mavlink_codec.MavlinkCodec` per robot (signed with the
+    swarm key when there is one, all sharing one replay guard) decodes what a firmware handed
+    over and encodes the relays each firmware sends on to its runtime.
+    """
+
+    def __init__(self, n_robots: int, max_latency_ticks: int, port: PhysicsPort, signing_key: bytes | None,
+                 contract: Contract) -> None:
+        from runtime.links.mavlink_codec import MavlinkCodec
+        from runtime.links.mavlink_signing import ReplayGuard, SigningConfig
+
+        guard = ReplayGuard()
+        signing = SigningConfig(signing_key) if signing_key is not None else None
+        self._codecs = [MavlinkCodec("bridge", k + 1, signing=signing, contract=contract, replay_guard=guard)
+                        for k in range(n_robots)]
+        self._port = port
+        self.radio = Radio(n_robots, max_latency_ticks, self._send)
+        self.refused = 0  # handed-over frames that did not decode or verify
+
+    def _send(self, k: int, records: list[Record]) -> bool:
+        ok = True
+        for record in records:
+            ok = self._port.send_radio(k + 1, self._codecs[k].encode(record)) and ok
+        return ok
+
+    def take(self, k: int, payload: bytes, tick: int, live: np.ndarray, sensing: Any, now_s: float) -> None:
+        """What robot ``k``'s firmware handed over: its runtime's NeighbourStates go on the radio."""
+        for item in self._codecs[k].feed(payload):
+            if isinstance(item, NeighbourState) and item.robot_id == k + 1:
+                self.radio.route(k, item, tick, live, sensing, now_s)
+            elif isinstance(item, Exception):
+                self.refused += 1
+
+
 class ExternalFirmwareBridge:
     """One real-time episode with external firmware; a context manager, then :meth:`run`."""
 
@@ -174,6 +221,7 @@ class ExternalFirmwareBridge:
         self._wall_s = self._join_s = 0.0
         self._end_reason: str | None = None
         self.observers = BridgeObservers(contract)  # none attached: the CLI finishes and closes them alike
+        self._radio: RadioOverPhysicsPort | None = None
 
     # ---- lifetime ------------------------------------------------------------------------------
     def open(self) -> "ExternalFirmwareBridge":
@@ -181,6 +229,9 @@ class ExternalFirmwareBridge:
         try:
             self.env.reset(seed=self.bridge.env_seed)
             self._port = PhysicsPort(self.config.physics_port)
+            if self.bridge.relay:
+                self._radio = RadioOverPhysicsPort(self.bridge.n_robots, self._profile.max_latency_ticks, self._port,
+                                                   self.bridge.signing_key, self.contract)
         except BaseException:
             self.close()
             raise
@@ -257,18 +308,27 @@ class ExternalFirmwareBridge:
         return np.array(self.env.sensing.alive, copy=True)
 
     def _pump(self, timeout_s: float) -> None:
-        assert self._port is not None
+        assert self._port is not None and self.env is not None
+        radio = self._radio.radio if self._radio is not None else None
+        due = radio.flush_due_s if radio is not None else None
+        if due is not None:
+            timeout_s = min(timeout_s, due - time.monotonic())  # held relays go out within RELAY_HOLD_S
         with selectors.DefaultSelector() as sel:
             sel.register(self._port.fileno(), selectors.EVENT_READ)
             sel.select(max(0.0, timeout_s))
         now = time.monotonic()
-        for kind, robot_id, wheels in self._port.receive_all():
+        for kind, robot_id, msg in self._port.receive_all():
             if not 1 <= robot_id <= len(self._robots):
                 continue
             robot = self._robots[robot_id - 1]
             robot.heard = True
-            if kind != HELLO and wheels is not None:
-                robot.take(wheels, now)
+            if kind == RADIO and isinstance(msg, bytes) and self._radio is not None:
+                if self.env.sensing.alive[robot_id - 1]:
+                    self._radio.take(robot_id - 1, msg, self._tick, self._live(self._tick), self.env.sensing, now)
+            elif kind != HELLO and isinstance(msg, Wheels):
+                robot.take(msg, now)
+        if radio is not None:
+            radio.flush_if_due(time.monotonic())
 
     def _run_realtime(self, on_tick: OnTick, started: float) -> None:
         tau = self.contract.tau_s
@@ -283,10 +343,14 @@ class ExternalFirmwareBridge:
             now = time.monotonic()
             if now - boundary > tau / 2:
                 self._overruns += 1
+            if self._radio is not None:
+                self._radio.radio.flush()  # every state heard this tick is relayed before the next tick's frames
             inputs = [r.wheel_input(tick_start, tau) for r in self._robots]
             if self._step([c for c, _ in inputs], np.array([f for _, f in inputs]), on_tick, started):
                 return
             tick_start = boundary if now - boundary < tau else now  # the twin keeps wall time
+            if self._radio is not None:
+                self._radio.radio.release(self._tick, self._live(self._tick))
             self._send_senses()
 
     def _send_senses(self, over: bool = False) -> None:
@@ -295,8 +359,10 @@ class ExternalFirmwareBridge:
         t = self._tick
         live = self._live(t)
         time_ms = int(round(t * self.contract.tau_s * 1000.0))
+        if self._radio is not None and not over:
+            self._radio.radio.count_offered(live, sensing.delivered & live[:, None] & live[None, :])
         for k, robot in enumerate(self._robots):
-            flags = SENSE_POSE_VALID
+            flags = SENSE_POSE_VALID | (SENSE_RADIO if self._radio is not None else 0)
             if live[k]:
                 flags |= SENSE_ALIVE
             if k in self._cut_at and t >= self._cut_at[k]:
@@ -347,6 +413,8 @@ class ExternalFirmwareBridge:
             "ticks_per_s": self._tick / self._wall_s if self._wall_s > 0 else 0.0,
             "overruns": self._overruns,
             "physics_malformed": self._port.malformed if self._port is not None else 0,
+            "radio": self._radio.radio.stats.as_dict() if self._radio is not None else {},
+            "radio_refused": self._radio.refused if self._radio is not None else 0,
             "robots": [r.summary(address) for r in self._robots],
             **self._record.as_dict(self._tick),
         }

@@ -21,12 +21,17 @@ WHEELS firmware -> bridge       left, right (float32 m/s), status (uint8), actio
 SENSE  bridge -> firmware       tick (uint32), time (uint32 ms of the twin's clock), x, y, yaw
                                 (float32), flags (uint8), 0 (3 bytes), 8 distances (float32 m, inf =
                                 nothing within range)
+RADIO  both ways                a MAVLink datagram of the robot's link: firmware -> bridge what its
+                                runtime broadcast (NeighbourStates), bridge -> firmware what the
+                                twin's radio delivers to it (others' states), to send on as it is
 ====== ======================== ==============================================================
 
 WHEELS flags: :data:`WHEELS_RUNTIME_HEARD` (the firmware heard its robot's runtime: a
 verified frame of it arrived).  SENSE flags: :data:`SENSE_POSE_VALID`, :data:`SENSE_ALIVE` (the twin robot works: a failed robot's
 firmware falls silent), :data:`SENSE_LINK_CUT` (fault injection: the firmware's own link carries
-nothing), :data:`SENSE_EPISODE_OVER` (the firmware shuts down).  The bridge learns each robot's
+nothing), :data:`SENSE_EPISODE_OVER` (the firmware shuts down), :data:`SENSE_RADIO` (the twin is
+the radio: as the emulating bridge relays what runtimes broadcast on their firmware links, the
+firmware hands it over in RADIO messages and sends on what comes back).  The bridge learns each robot's
 address from its HELLO or WHEELS; a datagram that is no message of this format is counted and
 dropped.  This module is the Python end and the one home of the layout;
 ``firmware/linux/physics_port.c`` is the C end (``tests/firmware`` runs them against each other).
@@ -54,6 +59,9 @@ __all__ = [
     "SENSE_ALIVE",
     "SENSE_LINK_CUT",
     "SENSE_EPISODE_OVER",
+    "SENSE_RADIO",
+    "RADIO",
+    "encode_radio",
     "WHEELS_RUNTIME_HEARD",
     "Wheels",
     "Sense",
@@ -69,14 +77,14 @@ __all__ = [
 DEFAULT_PHYSICS_PORT = 14590
 MAGIC = b"SWPP"
 VERSION = 1
-HELLO, WHEELS, SENSE = 1, 2, 3
-SENSE_POSE_VALID, SENSE_ALIVE, SENSE_LINK_CUT, SENSE_EPISODE_OVER = 1, 2, 4, 8
+HELLO, WHEELS, SENSE, RADIO = 1, 2, 3, 4
+SENSE_POSE_VALID, SENSE_ALIVE, SENSE_LINK_CUT, SENSE_EPISODE_OVER, SENSE_RADIO = 1, 2, 4, 8, 16
 WHEELS_RUNTIME_HEARD = 1
 
 _HEADER = struct.Struct("<4sBBBB")
 _WHEELS = struct.Struct("<ffBbHII")
 _SENSE = struct.Struct("<IIfffB3x8f")
-_MAX_DATAGRAM = 512
+_MAX_DATAGRAM = 2048  # a RADIO message carries a MAVLink datagram (at most 1472 bytes)
 
 
 @dataclass(frozen=True)
@@ -118,12 +126,16 @@ def encode_wheels(w: Wheels) -> bytes:
                                                        w.command_seq, w.commands)
 
 
+def encode_radio(robot_id: int, payload: bytes) -> bytes:
+    return _header(RADIO, robot_id) + bytes(payload)
+
+
 def encode_sense(s: Sense) -> bytes:
     return _header(SENSE, s.robot_id) + _SENSE.pack(s.tick, s.time_ms, *s.pose, s.flags, *s.distances_m)
 
 
-def decode(data: bytes) -> tuple[int, int, Wheels | Sense | None]:
-    """``(type, robot id, message)`` of a datagram (``message`` None for a HELLO); ValueError if it is none."""
+def decode(data: bytes) -> tuple[int, int, Wheels | Sense | bytes | None]:
+    """``(type, robot id, message)`` of a datagram (None for a HELLO, the payload for RADIO); ValueError if it is none."""
     if len(data) < _HEADER.size:
         raise ValueError(f"{len(data)} bytes: shorter than the header")
     magic, version, kind, robot_id, _ = _HEADER.unpack_from(data)
@@ -132,6 +144,8 @@ def decode(data: bytes) -> tuple[int, int, Wheels | Sense | None]:
     body = data[_HEADER.size:]
     if kind == HELLO and not body:
         return kind, robot_id, None
+    if kind == RADIO:
+        return kind, robot_id, bytes(body)
     if kind == WHEELS and len(body) == _WHEELS.size:
         left, right, status, action, flags, seq, commands = _WHEELS.unpack(body)
         if not (math.isfinite(left) and math.isfinite(right)):
@@ -162,9 +176,9 @@ class PhysicsPort:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    def receive_all(self) -> list[tuple[int, int, Wheels | None]]:
-        """Every datagram waiting: ``(type, robot id, Wheels or None)``; bad ones counted in :attr:`malformed`."""
-        out: list[tuple[int, int, Wheels | None]] = []
+    def receive_all(self) -> list[tuple[int, int, Wheels | bytes | None]]:
+        """Every datagram waiting: ``(type, robot id, Wheels, RADIO payload or None)``; bad ones counted in :attr:`malformed`."""
+        out: list[tuple[int, int, Wheels | bytes | None]] = []
         while True:
             try:
                 data, addr = self.sock.recvfrom(_MAX_DATAGRAM)
@@ -181,14 +195,20 @@ class PhysicsPort:
                 self.malformed += 1  # only the bridge sends SENSE
                 continue
             self.addresses[robot_id] = addr
-            out.append((kind, robot_id, msg if isinstance(msg, Wheels) else None))
+            out.append((kind, robot_id, msg if isinstance(msg, (Wheels, bytes)) else None))
 
     def send_sense(self, sense: Sense) -> bool:
-        addr = self.addresses.get(sense.robot_id)
+        return self._send(sense.robot_id, encode_sense(sense))
+
+    def send_radio(self, robot_id: int, payload: bytes) -> bool:
+        return self._send(robot_id, encode_radio(robot_id, payload))
+
+    def _send(self, robot_id: int, data: bytes) -> bool:
+        addr = self.addresses.get(robot_id)
         if addr is None:
             return False
         try:
-            self.sock.sendto(encode_sense(sense), addr)
+            self.sock.sendto(data, addr)
             return True
         except OSError:
             return False
