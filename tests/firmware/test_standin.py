@@ -56,8 +56,9 @@ def _links(kind: str) -> tuple[str, str]:
     return bus, bus
 
 
-@pytest.mark.parametrize("kind,signed", [("mavlink", False), ("mavlink", True), ("can", False), ("can", True)],
-                         ids=["mavlink", "mavlink-signed", "can", "can-authenticated"])
+# signed MAVLink runtimes drive the C firmware's robots in hil_tests ([c-firmware]); unsigned CAN ones in
+# test_in_the_loop.py: here the two other cases
+@pytest.mark.parametrize("kind,signed", [("mavlink", False), ("can", True)], ids=["mavlink", "can-authenticated"])
 def test_a_runtime_drives_the_c_firmware_every_tick_and_its_exit_stop_stops_the_wheels(
         standin_program, processes, tmp_path, forward_model, kind, signed):
     key = write_key_file(tmp_path / "swarm.key") if signed else None
