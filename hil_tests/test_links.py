@@ -66,7 +66,8 @@ def test_the_firmware_stops_the_wheels_within_half_a_second_of_a_killed_runtime(
                                "runtime")
         _wait_for(lambda: sum(line.get("event") == "tick" for line in read_jsonl(log)) >= 5, 60, "5 policy steps")
         processes.stop(proc, signal.SIGKILL)  # no goodbye: the runtime cannot send its stop
-        seen = observe_link(fw.addresses[robot], robot, fw.signing_key_file, 2.0)
+        # the seat frees 1 s after the killed runtime's last frame: 3 s see frames and at least one heartbeat
+        seen = observe_link(fw.addresses[robot], robot, fw.signing_key_file, 3.0)
         frames = [f for _, f in seen.frames]
     last = [line for line in read_jsonl(log) if line.get("event") == "tick"][-1]
     assert last["action"] == 1, "the robot was driving"
@@ -76,6 +77,7 @@ def test_the_firmware_stops_the_wheels_within_half_a_second_of_a_killed_runtime(
     assert len(after) >= 3, f"too few frames observed after the watchdog: {len(frames)} in all"
     assert all(f.status is RobotStatus.STOPPED_BY_TIMEOUT for f in after)
     assert len({f.pose for f in after}) == 1, "the robot did not move after its watchdog fired"
-    # and its heartbeats say so too (the firmware's clock: the frame times bound them)
-    late = [h for t, h in seen.heartbeats if t > seen.frames[0][0] + TAU]
-    assert late and all(h.status is RobotStatus.STOPPED_BY_TIMEOUT for h in late)
+    # and its heartbeats say so too (every one heard after the first frame, which came well after the watchdog)
+    late = [h for t, h in seen.heartbeats if t > seen.frames[0][0]]
+    assert late, f"no heartbeat heard in 3 s: {seen.heartbeats}"
+    assert all(h.status is RobotStatus.STOPPED_BY_TIMEOUT for h in late)
