@@ -41,7 +41,7 @@ import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
-from runtime.links import Link, open_link
+from runtime.links import Link
 from runtime.messages import Heartbeat, NeighbourState, Record, RobotStatus, Role, WheelCommand
 from sim_bridge.sil.config import BridgeConfig, LinkPlan, link_plan
 from sim_bridge.sil.firmware import CommandSnap, FirmwareEmulator, FirmwareSet
@@ -106,23 +106,7 @@ class Bridge:
         return self
 
     def _open_robot_link(self, robot_id: int) -> Link:
-        from runtime.recording import record_link
-
-        # with --record, each robot's link writes its own file (record_link leaves it as is without)
-        return record_link(self._open_plain_robot_link(robot_id), self.config.record, robot_id=robot_id)
-
-    def _open_plain_robot_link(self, robot_id: int) -> Link:
-        address = self.plan.bridge_address(robot_id)
-
-        def from_robot(record: Record) -> bool:  # drops our own CAN relays heard back
-            return record.robot_id == robot_id
-
-        if self.plan.scheme == "mavlink":
-            # robot_id: this link answers (and pins its reply address to) only that robot's runtime
-            return open_link(address, role="bridge", robot_id=robot_id, signing_key=self.config.signing_key,
-                             accept=from_robot)
-        # the swarm key signs MAVLink and authenticates CAN alike
-        return open_link(address, role="bridge", signing_key=self.config.signing_key, accept=from_robot)
+        return self.plan.open_bridge_link(robot_id, signing_key=self.config.signing_key, record=self.config.record)
 
     def close(self) -> None:
         if self._started:  # the episode is over: each runtime stops and exits (docs/protocol.md section 6)

@@ -11,7 +11,7 @@ import errno
 import socket
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from runtime.errors import ConfigError
 from runtime.messages import MAX_ROBOT_ID
@@ -21,6 +21,9 @@ from sim_bridge.world.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, evaluation
 from sim_bridge.world.faults import FaultProfile, load_fault_profile
 from sim_bridge.world.tasks import get_task
 from sim_bridge.world.twin import MAX_ROBOTS, MIN_ROBOTS
+
+if TYPE_CHECKING:
+    from runtime.links import Link
 
 __all__ = ["BridgeConfig", "LinkPlan", "link_plan", "check_listen_host", "WILDCARD_HOSTS"]
 
@@ -79,6 +82,23 @@ class LinkPlan:
 
     def bridge_address(self, robot_id: int) -> str:
         return self._address(robot_id, "bridge")
+
+    def open_bridge_link(self, robot_id: int, *, signing_key: Any = None, record: str | Path | None = None) -> "Link":
+        """The bridge's end of robot ``robot_id``'s firmware link (with ``record``: writing its own file)."""
+        from runtime.links import open_link
+        from runtime.recording import record_link
+
+        def from_robot(record_: Any) -> bool:  # drops our own CAN relays heard back
+            return record_.robot_id == robot_id
+
+        address = self.bridge_address(robot_id)
+        if self.scheme == "mavlink":
+            # robot_id: this link answers (and pins its reply address to) only that robot's runtime
+            link = open_link(address, role="bridge", robot_id=robot_id, signing_key=signing_key, accept=from_robot)
+        else:  # the swarm key signs MAVLink and authenticates CAN alike
+            link = open_link(address, role="bridge", signing_key=signing_key, accept=from_robot)
+        # with --record, each robot's link writes its own file (record_link leaves it as is without)
+        return record_link(link, record, robot_id=robot_id)
 
     def _address(self, robot_id: int, side: str) -> str:
         if self.kind == "template":
