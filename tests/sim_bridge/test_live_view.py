@@ -76,7 +76,9 @@ def test_the_live_view_address_is_port_or_host_and_port():
 
 def test_state_json_follows_a_real_time_run_while_a_stalled_browser_waits():
     """Real time, 15 ticks: the page's JSON shows every robot as the run goes; a client that connects and
-    never sends its request, and one that polls without pause, do not make the bridge overrun a tick."""
+    never sends its request, and one that polls ten times faster than the page does, do not make the bridge
+    overrun a tick.  (The polling client runs in this process, so its own loop competes with the bridge for
+    the interpreter; a browser is another process.)"""
     config = _config(4, lockstep=False, max_steps=15)
     seen: list[dict] = []
     with Bridge(config) as bridge:
@@ -91,6 +93,7 @@ def test_state_json_follows_a_real_time_run_while_a_stalled_browser_waits():
                 state = _get(f"{view.url}state.json?since={since}")
                 since += len(state["history"]["values"])
                 seen.append(state)
+                stop.wait(0.02)  # the page polls every 200 ms
 
         poller = threading.Thread(target=poll, daemon=True)
         poller.start()
