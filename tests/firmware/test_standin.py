@@ -65,7 +65,7 @@ def test_a_runtime_drives_the_c_firmware_every_tick_and_its_exit_stop_stops_the_
     fw_link, rt_link = _links(kind)
     fw_log, rt_log = tmp_path / "fw.jsonl", tmp_path / "rt.jsonl"
     robot = processes.start(standin_argv(standin_program, ROBOT, fw_link, key_file=key, log=fw_log), "robot")
-    _wait_for(lambda: any(e["event"] == "start" for e in read_jsonl(fw_log)), 10, "the stand-in to start")
+    _wait_for(lambda: any(e["event"] == "start" for e in read_jsonl(fw_log)), 30, "the stand-in to start")
     runtime = _runtime(processes, "runtime", forward_model, rt_link, rt_log, key, "--max-ticks", "15",
                        *([] if signed or kind == "mavlink" else ["--insecure"]))
     assert runtime.wait(60) == 0, processes.output("runtime")

@@ -206,10 +206,12 @@ def test_a_worker_run_killed_with_sigkill_leaves_no_actor_and_resumes(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
     done_before = len(_rows(out / "metrics.csv"))
     resumed = DistributedTrainer(load_preset_like(cfg), out, workers=WorkerConfig(workers=2), resume=True)
+    # the checkpoint may be a step ahead of metrics.csv (killed between the two writes): it is the truth
     assert resumed.next_episode >= done_before >= 3
+    start = resumed.next_episode
     assert resumed.run(max_episodes=2) is None
     rows = _rows(out / "metrics.csv")
-    assert len(rows) == resumed.next_episode == done_before + 2 and rows[-1]["worker"] in ("1", "2")
+    assert len(rows) == resumed.next_episode == start + 2 and rows[-1]["worker"] in ("1", "2")
 
 
 def load_preset_like(path: Path):
