@@ -103,6 +103,10 @@ class ParityReport:
 
 
 def _metadata(model: LoadedModel, contract: Contract) -> dict[str, str]:
+    from runtime.policy import ALGO_KEY, OUTPUTS_KEY
+
+    # a DDQN export keeps exactly the keys it always had; another learner says what its outputs are
+    learner = {} if model.algo == "ddqn" else {ALGO_KEY: model.algo, OUTPUTS_KEY: model.outputs}
     return {
         "swarm.contract_version": contract.version,
         "swarm.contract_fingerprint": contract.fingerprint(),
@@ -113,6 +117,7 @@ def _metadata(model: LoadedModel, contract: Contract) -> dict[str, str]:
             {"preset": model.preset, "seed": model.seed, "source": model.path.name, "commit": model.raw.get("commit", ""),
              **model.metrics_summary}
         ),
+        **learner,
     }
 
 
@@ -146,7 +151,8 @@ def export_onnx(model: LoadedModel, out_path: Path, *, opset: int = DEFAULT_OPSE
         for key, value in _metadata(model, contract).items():
             entry = proto.metadata_props.add()
             entry.key, entry.value = key, value
-        proto.doc_string = f"swarm-deploy policy for {model.task}: obs [batch,4,33] -> q [batch,5]"
+        outputs = "q [batch,5]" if model.outputs == "q_values" else f"q [batch,5] ({model.outputs} of a {model.algo} actor)"
+        proto.doc_string = f"swarm-deploy policy for {model.task}: obs [batch,4,33] -> {outputs}"
         onnx.checker.check_model(proto, full_check=True)
         _check_dynamic_batch(proto)
         onnx.save_model(proto, str(tmp), save_as_external_data=False)

@@ -47,6 +47,12 @@ METADATA_KEYS = (
     "swarm.toolkit_version",
     "swarm.training_summary",
 )
+#: written only for a learner other than the thesis' DDQN (absent: "ddqn" and "q_values"): which
+#: learner made the network and what its 5 outputs are ("logits" of a PPO actor); the greedy action
+#: is their argmax either way, so the runtime runs both alike
+ALGO_KEY, OUTPUTS_KEY = "swarm.algo", "swarm.outputs"
+#: what a network's outputs may be
+OUTPUT_KINDS = ("q_values", "logits")
 
 
 class PolicyError(ContractError):
@@ -97,6 +103,11 @@ class OnnxPolicy:
         self._check_contract()
         check_digest(seal, str(self.path))
         self.task = self.metadata.get("swarm.task", "")
+        self.algo = self.metadata.get(ALGO_KEY, "ddqn")
+        self.outputs = self.metadata.get(OUTPUTS_KEY, "q_values")
+        if self.outputs not in OUTPUT_KINDS:
+            raise PolicyError(f"{self.path}: metadata {OUTPUTS_KEY} is {self.outputs!r}; this runtime runs "
+                              f"{', '.join(OUTPUT_KINDS)} (greedy: their argmax)")
         self.contract_fingerprint = self.metadata["swarm.contract_fingerprint"]
         self._check_signature()
         self._input = np.zeros((1, *contract.window_shape), dtype=np.float32)
@@ -159,7 +170,7 @@ class OnnxPolicy:
 
     # ---- inference ---------------------------------------------------------------------------
     def q_values(self, windows: np.ndarray) -> np.ndarray:
-        """Q-values ``[B, 5]`` for windows ``[B, 4, 33]`` (float32)."""
+        """Q-values ``[B, 5]`` for windows ``[B, 4, 33]`` (float32); a PPO actor's logits (``outputs``)."""
         x = np.ascontiguousarray(windows, dtype=np.float32)
         if x.ndim != 3 or x.shape[1:] != self.contract.window_shape:
             raise ContractError(f"windows must be [batch, {self.contract.history_k}, {self.contract.features_per_step}]; got {x.shape}")

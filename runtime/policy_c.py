@@ -206,6 +206,8 @@ class CPolicy:
         self._check_sources()
         self._check_build(library_path, library_bytes)
         self.task = str(self.metadata.get("task", ""))
+        self.algo = str(self.metadata.get("algo", "ddqn"))  # what made the network (see runtime.policy.ALGO_KEY)
+        self.outputs = str(self.metadata.get("outputs", "q_values"))  # greedy = their argmax either way
         self.contract_fingerprint = str(self.metadata["contract_fingerprint"])
         self.library = CLibrary(library_path, contract, data=library_bytes)
         self._check_identity(library_path)

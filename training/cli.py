@@ -13,15 +13,23 @@ from runtime.errors import SwarmError
 
 log = logging.getLogger("swarm")
 
+PPO = "ppo"
+#: the learners of ``swarm-train --algo`` (ddqn: the thesis', the default)
+ALGOS = ("ddqn", PPO)
+
 
 @command("swarm-train")
 def train_main(argv: list[str] | None = None) -> int:
     parser = command_parser(
-        "swarm-train", "Train a swarm policy with the thesis' multi-stage Double DQN in the PyBullet twin.",
+        "swarm-train", "Train a swarm policy in the PyBullet twin: the thesis' multi-stage Double DQN (--algo ddqn, "
+        "the default) or shared-parameter PPO over several swarms (--algo ppo).",
         quiet_help="warnings and errors only, no progress bars",
     )
+    parser.add_argument("--algo", default=None, metavar="ALGO",
+                        help=f"the learner: {', '.join(ALGOS)} (default ddqn, the thesis'; ppo trains the presets in "
+                             "training/presets/ppo/, one process, bit-reproducible per seed)")
     parser.add_argument("--task", help="dispersion, square_lattice, aggregation, chain (or a registered task)")
-    parser.add_argument("--preset", default=None, help="committed preset: paper or fast (default fast)")
+    parser.add_argument("--preset", default=None, help="committed preset: paper or fast (default fast; with --algo ppo: ppo)")
     parser.add_argument("--config", type=Path, help="a TOML file with the shape of the presets (instead of --preset)")
     parser.add_argument("--seed", type=int, default=None, help="overrides the preset's seed")
     parser.add_argument("--out", type=Path, required=True, help="output folder (metrics.csv, checkpoint, model.pt, plots)")
@@ -37,6 +45,8 @@ def train_main(argv: list[str] | None = None) -> int:
                              "(HOST:PORT, ray://HOST:PORT or auto); needs the cluster extra")
     args = parser.parse_args(argv)
     setup_logging(args)
+    if args.algo is not None and args.algo not in ALGOS:
+        return fail("swarm-train", f"unknown --algo {args.algo!r}; valid: {', '.join(ALGOS)}")
     if args.workers is not None and args.workers < 0:
         return fail("swarm-train", f"--workers must be >= 0 (0: one process); got {args.workers}")
     if args.ray is not None and args.workers == 0:
@@ -51,6 +61,9 @@ def train_main(argv: list[str] | None = None) -> int:
 
         if args.config is not None and args.preset is not None:
             return fail("swarm-train", "give either --preset or --config, not both")
+        algo = args.algo or (checkpoint_algo(args.out) if args.resume else "ddqn")
+        if algo == PPO:
+            return _train_ppo(args)
         if args.config is not None:
             config = load_config_file(args.config, seed=args.seed)
             if args.task is not None and args.task != config.task:
@@ -86,6 +99,53 @@ def train_main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def checkpoint_algo(out: Path) -> str:
+    """The learner of the run in ``out`` (its checkpoint says ``algo``; DDQN checkpoints predate the key)."""
+    path = out / "checkpoint.pt"
+    if not path.is_file():
+        return "ddqn"  # the runner names what is missing
+    import torch
+
+    try:
+        return str(torch.load(path, map_location="cpu", weights_only=True).get("algo", "ddqn"))
+    except Exception:
+        return "ddqn"  # unreadable: the runner's own message says so
+
+
+def _train_ppo(args) -> int:
+    """``--algo ppo``: the PPO presets or a PPO config file, one process."""
+    from training.ppo.config import PRESET, load_ppo_config_file, load_ppo_preset
+    from training.ppo.runner import PPOTrainer
+
+    if args.workers or args.ray is not None:
+        return fail("swarm-train", "--algo ppo steps its swarms in one process ([ppo] swarms); --workers and --ray are "
+                                   "for --algo ddqn")
+    if args.preset not in (None, PRESET):
+        return fail("swarm-train", f"--algo ppo trains the {PRESET!r} presets (training/presets/{PRESET}/<task>.toml) or "
+                                   f"a --config file; --preset {args.preset} is a DDQN preset")
+    if args.config is not None:
+        config = load_ppo_config_file(args.config, seed=args.seed)
+        if args.task is not None and args.task != config.task:
+            return fail("swarm-train", f"--task {args.task} differs from the config file's task {config.task!r}")
+    else:
+        if args.task is None:
+            return fail("swarm-train", "--task is required with a preset")
+        config = load_ppo_preset(args.task, seed=args.seed)
+    trainer = PPOTrainer(config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
+    try:
+        model = trainer.run(max_episodes=args.max_episodes)
+    except KeyboardInterrupt:
+        print(f"swarm-train: interrupted;{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if model is None:
+        print(f"stopped after --max-episodes;{_partial_model_note(trainer, write=False)} "
+              f"continue with: swarm-train --algo ppo --out {args.out} --task {config.task} --resume")
+        return 0
+    print(f"model: {model}  ({trainer.episodes_planned} episodes in {len(trainer.metrics)} PPO updates, "
+          f"{trainer.metrics[-1].wall_s:.0f} s)")
+    return 0
+
+
 def _partial_model_note(trainer, *, write: bool = True) -> str:
     """' partial model: PATH (k of N episodes);' for the stop message ('' when there is none).
 
@@ -102,7 +162,8 @@ def _partial_model_note(trainer, *, write: bool = True) -> str:
             log.warning("could not write the partial model %s: %s", path, exc)
     if not path.exists():
         return ""
-    return f" partial model: {path} ({len(trainer.metrics)} of {trainer.episodes_planned} episodes);"
+    done = getattr(trainer, "episodes_done", len(trainer.metrics))  # a PPO run's rows are updates, not episodes
+    return f" partial model: {path} ({done} of {trainer.episodes_planned} episodes);"
 
 
 EVAL_EPILOG = """\

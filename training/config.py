@@ -166,7 +166,9 @@ def _dataclass_from(cls: type, data: Mapping[str, Any], where: str) -> Any:
 def config_from_mapping(data: Mapping[str, Any], *, preset: str = "custom") -> TrainConfig:
     """Build a TrainConfig from a TOML-shaped mapping, checking every key."""
     top = ["task", "seed", "notes", "stages", "reward_task_params", *_SECTIONS]
-    check_known_keys(data, top, "top-level")
+    if data.get("algo", "ddqn") != "ddqn":  # a PPO file (training/presets/ppo/): another learner's shape
+        raise ConfigError(f"this is an algo = {data['algo']!r} config; train it with swarm-train --algo {data['algo']}")
+    check_known_keys(data, [*top, "algo"], "top-level")
     if "task" not in data or "stages" not in data:
         raise ConfigError("a training config needs 'task' and at least one [[stages]] table")
     stages = []

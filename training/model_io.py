@@ -4,7 +4,9 @@ A model file is a plain dict of tensors, strings and ints, loadable with
 ``torch.load(weights_only=True)``: ``format``, ``kind`` ("swarm-model"), ``task``,
 ``preset``, ``seed``, ``config_json``, ``network_json``, ``contract_fingerprint``,
 ``contract_json``, ``weights`` (the final stage's target network) and
-``metrics_summary_json``.
+``metrics_summary_json``.  A PPO model (``swarm-train --algo ppo``) has the same keys, its
+``weights`` being the actor's, plus ``algo`` ("ppo") and ``outputs`` ("logits"); DDQN models
+have neither (read as "ddqn", "q_values").
 """
 
 from __future__ import annotations
@@ -34,6 +36,8 @@ class LoadedModel:
     contract: dict[str, Any]
     metrics_summary: dict[str, Any]
     raw: dict[str, Any]
+    algo: str = "ddqn"  # the learner; "ppo": the network is a PPO actor
+    outputs: str = "q_values"  # what its 5 outputs are ("logits" of a PPO actor); greedy = argmax either way
 
 
 def load_model(path: str | Path, *, task: str | None = None, contract: Contract = CONTRACT_V1) -> LoadedModel:
@@ -79,11 +83,13 @@ def load_model(path: str | Path, *, task: str | None = None, contract: Contract 
         contract=json.loads(state["contract_json"]),
         metrics_summary=json.loads(state.get("metrics_summary_json", "{}")),
         raw=state,
+        algo=str(state.get("algo", "ddqn")),
+        outputs=str(state.get("outputs", "q_values")),
     )
 
 
 class TorchPolicy:
-    """Greedy Q-value policy from a loaded model (torch eager)."""
+    """Greedy policy from a loaded model (torch eager): argmax of its Q-values or logits."""
 
     def __init__(self, model: LoadedModel) -> None:
         self.model = model

@@ -95,6 +95,8 @@ class PolicySource:
     onnx_path: Path  # the parity reference: the .onnx itself, or the .pt exported to a temporary file
     rollout_model: Any  # a training.model_io.LoadedModel whose network drives the twin for rollout windows
     training_summary: dict[str, Any]
+    algo: str = "ddqn"  # the learner; another than DDQN is written into the manifest with what its outputs are
+    outputs: str = "q_values"
 
 
 @dataclass
@@ -156,13 +158,14 @@ def load_source(path: Path, work: Path, contract: Contract = CONTRACT_V1) -> Pol
         weights = weights_from_onnx(path, contract)
         model = LoadedModel(path=path, task=policy.task, preset="", seed=0, network=_OnnxNetwork(path), config={},
                             contract=contract.to_dict(), metrics_summary={}, raw={})
-        return PolicySource(path, policy.task, weights, path, model, policy.training_summary)
+        return PolicySource(path, policy.task, weights, path, model, policy.training_summary, policy.algo, policy.outputs)
     from export.onnx_export import export_onnx
 
     model = load_model(path, contract=contract)
     weights = weights_from_torch(model.network, contract)
     reference = export_onnx(model, work / "reference.onnx", contract=contract)
-    return PolicySource(path, model.task, weights, reference, model, OnnxPolicy(reference, contract).training_summary)
+    return PolicySource(path, model.task, weights, reference, model, OnnxPolicy(reference, contract).training_summary,
+                        model.algo, model.outputs)
 
 
 def _parity_windows(source: PolicySource, count: int, *, seed: int) -> tuple[np.ndarray, int]:
@@ -284,6 +287,8 @@ def export_c99(source_path: Path, folder: Path, options: C99Options = C99Options
         "checks": {"parity": parity.to_dict() if parity else None, "features": features.to_dict() if features else None},
         "footprint": footprint.to_dict(),
     }
+    if source.algo != "ddqn":  # as the ONNX metadata: a DDQN manifest keeps exactly its keys
+        manifest.update(algo=source.algo, outputs=source.outputs)
     sealed = seal_manifest(manifest, options.swarm_key)
     atomic_write_bytes(folder / MANIFEST_NAME, (json.dumps(sealed, indent=1, sort_keys=True) + "\n").encode())
     return C99Result(folder, sealed, parity, features, footprint, library_record["sha256"] if library_record else None,
