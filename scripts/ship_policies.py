@@ -77,14 +77,16 @@ def train(tasks: list[str], preset: str, seed: int) -> None:
 def verify(tasks: list[str]) -> int:
     import torch
 
-    from training.config import config_to_dict, load_preset
+    from training.config import config_from_mapping, load_preset
 
     failures = 0
     for task in tasks:
         shipped = torch.load(ROOT / "models" / f"{task}.pt", weights_only=True)
         preset, seed = shipped["preset"], int(shipped["seed"])
-        now = config_to_dict(load_preset(preset, task, seed=seed))
-        if now != json.loads(shipped["config_json"]):
+        # compared as configs, not as dicts: a key added since (with today's behaviour as its
+        # default) is absent from the model's record and reads back as that default
+        now = load_preset(preset, task, seed=seed)
+        if now != config_from_mapping(json.loads(shipped["config_json"]), preset=preset):
             print(f"{task}: MISMATCH: training/presets/{preset}/{task}.toml no longer holds the config models/{task}.pt was trained with")
             failures += 1
             continue

@@ -15,6 +15,16 @@ the prioritized replay memory:
 4. Every ``target_copy_steps`` (C = 20) learner steps, the target network becomes a hard copy of
    the online network.
 
+Two additions, both off by default (the thesis' learner):
+
+* ``n_step`` > 1: the rows are n-step transitions (:mod:`training.nstep`), bootstrapped with
+  ``gamma ** n_step``.
+* ``update(batch, margin_weight=lambda)``: DQfD's large-margin loss (Hester et al. 2018) on the
+  rows that carry an expert's action ``a_E`` (``batch.expert_action >= 0``)::
+
+      L_E = (1/B) sum_j w_j [has a_E]_j (max_a [Q(s_j, a) + m [a != a_E]] - Q(s_j, a_E))
+      L   = L_TD + lambda L_E
+
 Acting during training uses the online network (Algorithm 4: "Find Q(lambda_t, a)" with the
 policy network) through Boltzmann exploration.  Between stages, :meth:`load_target_into_both`
 implements "stage j starts from stage j-1's TARGET weights".
@@ -64,6 +74,7 @@ class TransitionBatch(Protocol):
     next_obs: np.ndarray  # [B, K, F] float32
     terminated: np.ndarray  # [B] bool
     weights: np.ndarray  # [B] float
+    # optional: expert_action [B] int (-1: no label), read by the margin loss
 
 
 @dataclass(frozen=True)
@@ -80,8 +91,11 @@ class DQNConfig:
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
     network: QNetworkConfig = field(default_factory=QNetworkConfig)
+    n_step: int = 1  # rows are n-step transitions, bootstrapped with gamma ** n_step (thesis: 1)
 
     def __post_init__(self) -> None:
+        if isinstance(self.n_step, bool) or not isinstance(self.n_step, int) or self.n_step < 1:
+            raise ConfigError(f"n_step must be an integer >= 1 (1: one-step targets, the thesis); got {self.n_step!r}")
         if not 0.0 <= self.gamma <= 1.0:
             raise ConfigError(f"gamma must lie in [0, 1], got {self.gamma}")
         if int(self.target_copy_steps) < 1:
@@ -166,10 +180,15 @@ class DoubleDQN:
         next_action = self.online(next_obs).argmax(dim=1, keepdim=True)  # [B, 1]  online selects
         next_q = self.target(next_obs).gather(1, next_action).squeeze(1)  # [B]   target evaluates
         not_done = (~terminated).to(next_q.dtype)  # [B]   0 where terminated: z = r
-        return reward + self.config.gamma * not_done * next_q
+        discount = self.config.gamma if self.config.n_step == 1 else self.config.gamma**self.config.n_step
+        return reward + discount * not_done * next_q
 
-    def update(self, batch: TransitionBatch) -> dict[str, Any]:
+    def update(self, batch: TransitionBatch, *, margin_weight: float = 0.0, margin_m: float = 0.8) -> dict[str, Any]:
         """One learner step on ``batch``; returns statistics and the TD errors for the priorities.
+
+        ``margin_weight`` > 0 adds DQfD's large-margin loss (margin ``margin_m``) on the rows whose
+        ``batch.expert_action`` is >= 0 (see the module docstring); the statistics then also hold
+        ``margin_loss`` and ``expert_agreement`` (share of labelled rows whose argmax is a_E).
 
         Keys: ``td_errors`` (np.ndarray [B], z - Q before the step), ``loss``, ``mean_abs_td``,
         ``mean_q`` (Q(s, a) before the step), ``mean_target``, ``grad_norm`` (before clipping),
@@ -196,6 +215,19 @@ class DoubleDQN:
         q = q_all.gather(1, action[:, None]).squeeze(1)  # [B]
         delta = z - q  # [B]
         loss = (weights * delta.pow(2)).mean()  # eq. 5.25
+        extra: dict[str, float] = {}
+        labels = getattr(batch, "expert_action", None)
+        if margin_weight > 0.0 and labels is not None:
+            a_e = torch.as_tensor(np.asarray(labels), dtype=torch.int64).reshape(-1)  # [B], -1 = none
+            has = (a_e >= 0).to(q_all.dtype)  # [B]
+            a_e = a_e.clamp(min=0)
+            margins = torch.full_like(q_all, float(margin_m)).scatter(1, a_e[:, None], 0.0)  # [B, A]
+            q_e = q_all.gather(1, a_e[:, None]).squeeze(1)  # [B]
+            j_e = (q_all + margins).max(dim=1).values - q_e  # [B] >= 0
+            margin_loss = (weights * has * j_e).sum() / b
+            loss = loss + margin_weight * margin_loss
+            agree = ((q_all.argmax(dim=1) == a_e).to(q_all.dtype) * has).sum() / has.sum().clamp(min=1.0)
+            extra = {"margin_loss": float(margin_loss.detach()), "expert_agreement": float(agree)}
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -220,6 +252,7 @@ class DoubleDQN:
             "learning_rate": self._learning_rate,
             "learner_steps": self.learner_steps,
             "target_copied": copied,
+            **extra,
         }
 
     def sync_target(self) -> None:

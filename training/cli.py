@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from runtime.cli_args import EXIT_INTERRUPTED, command, command_parser, fail, setup_logging
-from runtime.errors import SwarmError
+from runtime.errors import ConfigError, SwarmError
 
 log = logging.getLogger("swarm")
 
@@ -32,6 +32,11 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--preset", default=None, help="committed preset: paper or fast (default fast; with --algo ppo: ppo)")
     parser.add_argument("--config", type=Path, help="a TOML file with the shape of the presets (instead of --preset)")
     parser.add_argument("--seed", type=int, default=None, help="overrides the preset's seed")
+    parser.add_argument("--expert", default=None, metavar="NAME",
+                        help="learn from an expert first (DAgger with DQfD's losses), then the preset's RL stages: "
+                             "global (the task's centralised expert, which reads the twin's ground truth), rule "
+                             "(the task's rule), global:<task> or rule:<task>[:key=value,...]; the preset's [expert] "
+                             "table (or the default recipe) says how; see training/imitation.py")
     parser.add_argument("--out", type=Path, required=True, help="output folder (metrics.csv, checkpoint, model.pt, plots)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--force", action="store_true", help="overwrite a finished or different run in --out")
@@ -63,6 +68,9 @@ def train_main(argv: list[str] | None = None) -> int:
             return fail("swarm-train", "give either --preset or --config, not both")
         algo = args.algo or (checkpoint_algo(args.out) if args.resume else "ddqn")
         if algo == PPO:
+            if args.expert is not None:
+                return fail("swarm-train", "--expert seeds --algo ddqn runs (training/imitation.py); --algo ppo has no "
+                                           "expert phase (its learner can call training.experts itself)")
             return _train_ppo(args)
         if args.config is not None:
             config = load_config_file(args.config, seed=args.seed)
@@ -72,6 +80,12 @@ def train_main(argv: list[str] | None = None) -> int:
             if args.task is None:
                 return fail("swarm-train", "--task is required with a preset")
             config = load_preset(args.preset or "fast", args.task, seed=args.seed)
+        if args.expert is not None:
+            config = _with_expert(config, args.expert)
+        if (args.ray is not None or args.workers) and (config.expert is not None or config.shaping is not None
+                                                       or config.learner.n_step > 1):
+            return fail("swarm-train", "an [expert], [shaping] or n_step > 1 trains in one process only; "
+                                       "leave out --workers and --ray")
         if args.ray is None and not args.workers:
             trainer = Trainer(config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
         else:
@@ -144,6 +158,21 @@ def _train_ppo(args) -> int:
     print(f"model: {model}  ({trainer.episodes_planned} episodes in {len(trainer.metrics)} PPO updates, "
           f"{trainer.metrics[-1].wall_s:.0f} s)")
     return 0
+
+
+def _with_expert(config, name: str):
+    """``config`` learning from the expert ``name`` (checked against the task; one-line errors)."""
+    import dataclasses
+
+    from training.experts import load_expert
+    from training.imitation import ExpertConfig
+
+    load_expert(name, config.task)  # an unknown name or another task's expert: ConfigError, exit 2
+    if not config.stages:
+        raise ConfigError(f"--expert seeds the RL stages of a preset; {config.preset} has no RL stage ([[stages]]) to "
+                          "seed (an imitation-only config names its expert in its [expert] table)")
+    expert = dataclasses.replace(config.expert, name=name) if config.expert is not None else ExpertConfig(name=name)
+    return dataclasses.replace(config, expert=expert)
 
 
 def _partial_model_note(trainer, *, write: bool = True) -> str:

@@ -19,12 +19,16 @@ from typing import Any, Mapping
 
 from runtime.errors import ConfigError, UnknownNameError, check_known_keys
 from training.algorithm import DQNConfig
+from training.imitation import ExpertConfig
 from training.modules import QNetworkConfig
+from training.shaping import ShapingConfig
 
 __all__ = [
     "StageConfig",
     "ReplayConfig",
     "RunnerConfig",
+    "ExpertConfig",
+    "ShapingConfig",
     "TrainConfig",
     "load_preset",
     "load_config_file",
@@ -131,11 +135,17 @@ class TrainConfig:
     # e.g. ``sensing_range_m`` of aggregation).  Metrics, episode ends and evaluation keep
     # the task's own discrepancy.  Empty = the thesis reward exactly.
     reward_task_params: dict[str, float] = field(default_factory=dict)
+    # Learning from an expert (TOML table ``[expert]``, ``swarm-train --expert``): None = pure RL,
+    # the thesis.  Absent from a config's dict when None, so older configs read back equal.
+    expert: ExpertConfig | None = None
+    # Reward shaping terms on top of the thesis reward (``[shaping]``): None = the thesis reward.
+    shaping: ShapingConfig | None = None
 
     def __post_init__(self) -> None:
-        if not self.stages:
-            raise ConfigError("a training config needs at least one stage")
         object.__setattr__(self, "stages", tuple(self.stages))
+        if not self.stages and (self.expert is None or self.expert.dagger_episodes < 1):
+            raise ConfigError("a training config needs at least one stage (or [expert] dagger_episodes >= 1: "
+                              "imitation alone)")
         params = self.reward_task_params
         if not isinstance(params, Mapping):
             raise ConfigError(f"reward_task_params must be a table of name = number; got {params!r}")
@@ -146,6 +156,8 @@ class TrainConfig:
 
 
 _SECTIONS: dict[str, type] = {"learner": DQNConfig, "replay": ReplayConfig, "runner": RunnerConfig}
+#: sections that are absent (None) unless the config has their table
+_OPTIONAL_SECTIONS: dict[str, type] = {"expert": ExpertConfig, "shaping": ShapingConfig}
 
 
 def _dataclass_from(cls: type, data: Mapping[str, Any], where: str) -> Any:
@@ -165,16 +177,18 @@ def _dataclass_from(cls: type, data: Mapping[str, Any], where: str) -> Any:
 
 def config_from_mapping(data: Mapping[str, Any], *, preset: str = "custom") -> TrainConfig:
     """Build a TrainConfig from a TOML-shaped mapping, checking every key."""
-    top = ["task", "seed", "notes", "stages", "reward_task_params", *_SECTIONS]
+    top = ["task", "seed", "notes", "stages", "reward_task_params", *_SECTIONS, *_OPTIONAL_SECTIONS]
     if data.get("algo", "ddqn") != "ddqn":  # a PPO file (training/presets/ppo/): another learner's shape
         raise ConfigError(f"this is an algo = {data['algo']!r} config; train it with swarm-train --algo {data['algo']}")
     check_known_keys(data, [*top, "algo"], "top-level")
-    if "task" not in data or "stages" not in data:
+    if "task" not in data or ("stages" not in data and "expert" not in data):
         raise ConfigError("a training config needs 'task' and at least one [[stages]] table")
     stages = []
-    for k, stage in enumerate(data["stages"]):
+    for k, stage in enumerate(data.get("stages", [])):
         stages.append(_dataclass_from(StageConfig, stage, f"stages[{k}]"))
     sections = {name: _dataclass_from(cls, data.get(name, {}), name) for name, cls in _SECTIONS.items()}
+    for name, cls in _OPTIONAL_SECTIONS.items():
+        sections[name] = _dataclass_from(cls, data[name], name) if name in data else None
     return TrainConfig(
         task=str(data["task"]),
         stages=tuple(stages),

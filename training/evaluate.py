@@ -179,6 +179,8 @@ def run_test(policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: i
     with SwarmEnv(evaluation_env_config(config.task, n, max_steps, config.faults)) as env:
         obs, info = env.reset(seed=seed)
         guard = SafetyGuard(n, config.guard, env.contract) if config.guard is not None else None
+        if (bind_env := getattr(policy, "bind_env", None)) is not None:  # a centralised expert reads the twin
+            bind_env(env)
         initial = info["discrepancy_per_robot"]
         start_xy = info["poses"][:, :2].copy()
         monitor = EpisodeMonitor(env.contract, config.settle_ticks, config.settle_distance_m)
@@ -306,6 +308,12 @@ def load_policy(spec: str | Path, task: str | None = None) -> tuple[Any, dict[st
         if task is not None and rule.task != task:
             raise ConfigError(f"{spec} is the {rule.task!r} rule, not {task!r}")
         return rule, {"path": rule.path, "task": rule.task, "format": "rule", "params": asdict(rule.params)}
+    from training.experts import ExpertPolicy, is_expert_spec, load_expert
+
+    if is_expert_spec(spec):  # global:<task>, the centralised expert (training.experts): a bar, not deployable
+        expert_task = str(spec).partition(":")[2]
+        load_expert(str(spec), task or expert_task)  # unknown or another task's: one line
+        return ExpertPolicy(expert_task), {"path": str(spec), "task": expert_task, "format": "expert"}
     path = Path(spec)
     if not path.exists():
         raise ConfigError(f"model file {path} does not exist (or give a rule: {', '.join(_rule_names())})")

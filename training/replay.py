@@ -75,6 +75,8 @@ class Batch:
     next_obs: np.ndarray  # [B, 4, 33] float32
     terminated: np.ndarray  # [B] bool
     weights: np.ndarray  # [B] float32, importance-sampling weights in (0, 1]
+    # [B] int64, the expert's action in that state (-1: none); None when the memory keeps no labels
+    expert_action: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.indices.shape[0])
@@ -135,6 +137,7 @@ class PrioritizedReplay:
         xi: float = 1e-3,
         seed: int | None = None,
         rng: np.random.Generator | None = None,
+        labelled: bool = False,
     ) -> None:
         if int(capacity) < 1:
             raise ConfigError(f"replay capacity must be a positive integer, got {capacity}")
@@ -157,6 +160,9 @@ class PrioritizedReplay:
         self._reward = np.zeros(n, dtype=np.float32)
         self._terminated = np.zeros(n, dtype=bool)
         self._priority = np.zeros(n, dtype=np.float64)  # p, before the alpha exponent
+        # labelled: every row also keeps an expert's action (-1 = none) for DQfD's margin loss
+        self.labelled = bool(labelled)
+        self._expert_action = np.full(n if labelled else 0, -1, dtype=np.int64)
 
         self._depth = max(1, int(np.ceil(np.log2(n))))  # levels below the root
         self._leaves = 1 << self._depth
@@ -207,12 +213,16 @@ class PrioritizedReplay:
         reward: np.ndarray,
         next_obs: np.ndarray,
         terminated: np.ndarray,
+        expert_action: np.ndarray | None = None,
     ) -> np.ndarray:
         """Store n transitions (one per agent) at priority ``p_MAX``; returns their rows [n].
 
         ``obs``/``next_obs`` are [n, *window_shape]; ``action``, ``reward``, ``terminated`` are
         [n].  When fewer than n rows are free, the lowest-priority stored transitions make room.
+        ``expert_action`` [n] (a labelled memory only; -1 = no label, the default).
         """
+        if expert_action is not None and not self.labelled:
+            raise ContractError("expert_action given to a replay memory that keeps no labels (labelled=False)")
         obs = np.asarray(obs, dtype=np.float32)
         next_obs = np.asarray(next_obs, dtype=np.float32)
         if obs.ndim == len(self.window_shape):  # one transition without its batch axis
@@ -241,6 +251,11 @@ class PrioritizedReplay:
         self._action[rows] = action
         self._reward[rows] = reward
         self._terminated[rows] = terminated
+        if self.labelled:
+            labels = np.full(n, -1, dtype=np.int64) if expert_action is None else np.asarray(expert_action, dtype=np.int64).reshape(-1)
+            if labels.shape[0] != n:
+                raise ContractError(f"expert_action has {labels.shape[0]} entries; obs has {n} transitions")
+            self._expert_action[rows] = labels
         self._set_priorities(rows, np.full(n, self._max_priority))
         return rows
 
@@ -294,6 +309,7 @@ class PrioritizedReplay:
             next_obs=self._next_obs[rows],
             terminated=self._terminated[rows],
             weights=weights.astype(np.float32),
+            expert_action=self._expert_action[rows] if self.labelled else None,
         )
 
     # ---- checkpoints --------------------------------------------------------------------------
@@ -306,7 +322,9 @@ class PrioritizedReplay:
         """
         n = self._size
         rng_state = json.dumps(self._rng.bit_generator.state).encode("utf-8")
+        labels = {"expert_action": self._expert_action[:n].copy()} if self.labelled else {}
         return {
+            **labels,
             "capacity": np.array(self.capacity, dtype=np.int64),
             "window_shape": np.array(self.window_shape, dtype=np.int64),
             "alpha": np.array(self.alpha, dtype=np.float64),
@@ -341,6 +359,8 @@ class PrioritizedReplay:
                 f"replay state's generator is {rng_state.get('bit_generator')}; this memory uses "
                 f"{type(self._rng.bit_generator).__name__}"
             )
+        if self.labelled and "expert_action" not in arrays:
+            raise ConfigError("replay state keeps no expert labels; this memory is labelled (a run with an [expert])")
         n = int(arrays["size"])
         self.alpha = float(arrays["alpha"])
         self.xi = float(arrays["xi"])
@@ -356,6 +376,9 @@ class PrioritizedReplay:
         ):
             store[:n] = arrays[name]
             store[n:] = 0
+        if self.labelled:
+            self._expert_action[:n] = arrays["expert_action"]
+            self._expert_action[n:] = -1
         self._sum[:] = 0.0
         self._min[:] = np.inf
         if n:

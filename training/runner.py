@@ -78,7 +78,10 @@ from training.algorithm import DoubleDQN
 from training.config import TrainConfig, check_known_keys, config_from_mapping, config_to_dict
 from training.provenance import source_commit
 from training.exploration import linear_temperature
+from training.imitation import mix_actions
+from training.nstep import NStepFolder
 from training.replay import PrioritizedReplay, linear_beta, read_replay_file
+from training.shaping import shaping_terms
 
 __all__ = ["Trainer", "EpisodeMetrics", "METRIC_FIELDS", "CHECKPOINT_FORMAT", "MODEL_FORMAT", "episode_seed"]
 
@@ -156,9 +159,15 @@ class Trainer:
         self.contract = contract
         self.progress = progress
         self.commit = source_commit()  # the code this run starts from (recorded in model.pt)
-        get_task(config.task).validate_robot_count(config.stages[0].robots)
         for stage in config.stages:
             get_task(config.task).validate_robot_count(stage.robots)
+        self.expert = None
+        if config.expert is not None:  # refuses an unknown expert or one of another task, before any file is touched
+            from training.experts import load_expert
+
+            self.expert = load_expert(config.expert.name, config.task, contract)
+            for robots in config.expert.dagger_robots:
+                get_task(config.task).validate_robot_count(robots)
         self._prepare_out_dir(resume=resume, force=force)
         if resume:
             config = self._checkpoint_config(config)
@@ -174,8 +183,12 @@ class Trainer:
             alpha=config.replay.alpha,
             xi=config.replay.xi,
             rng=np.random.default_rng(replay_seq),
+            labelled=self.expert is not None,
         )
         self.explore_rng = np.random.default_rng(explore_seq)
+        # the imitation phase's own stream (a third child: the first two are as without an expert)
+        self.expert_rng = np.random.default_rng(root.spawn(1)[0])
+        self.imitation_done = 0  # imitation episodes played (stage 0 of metrics.csv)
         self.metrics: list[EpisodeMetrics] = []
         self.next_stage = 0
         self.next_episode = 0
@@ -193,6 +206,10 @@ class Trainer:
         started = time.monotonic()
         done_here = 0
         try:
+            if self.expert is not None and self.imitation_done < self.config.expert.dagger_episodes:
+                done_here = self._run_imitation(started, max_episodes)
+                if self.imitation_done < self.config.expert.dagger_episodes:
+                    return None
             for stage_idx in range(self.next_stage, len(self.config.stages)):
                 stage = self.config.stages[stage_idx]
                 if self.next_episode == 0:
@@ -253,26 +270,64 @@ class Trainer:
         temperature = linear_temperature(stage.initial_temperature, episode, stage.episodes)
         profile, spread = draw_episode_conditions(self.explore_rng, runner, stage)
         env = self._env(stage_idx, profile, spread)
-        obs, info = env.reset(seed=episode_seed(cfg.seed, stage_idx, episode))
+        margin = cfg.expert.rl_margin_weight if cfg.expert is not None else 0.0
+        return self._play(
+            env, episode_seed(cfg.seed, stage_idx, episode), stage.steps_per_episode,
+            act=lambda q, labels: choose_actions(q, temperature, self.explore_rng, runner),
+            beta_at=lambda t: linear_beta((episode + t / stage.steps_per_episode) / stage.episodes,
+                                          cfg.replay.beta_start, cfg.replay.beta_end),
+            updates_per_step=runner.updates_per_step, margin_weight=margin,
+            row=dict(stage=stage_idx + 1, episode=episode + 1, robots=stage.robots, temperature=temperature,
+                     fault_profile=profile), started=started,
+        )
+
+    def _play(self, env: SwarmEnv, seed: int, max_steps: int, *, act, beta_at, updates_per_step: int,
+              margin_weight: float, row: dict, started: float, log_agreement: bool = False) -> EpisodeMetrics:
+        """One episode: act, store every live robot's transition, learn; the metrics row.
+
+        ``act(q [n, A], labels [n] or None)`` chooses the actions; labels are the expert's, asked
+        for while it has a use (the imitation phase, or ``rl_margin_weight`` > 0).
+        """
+        cfg = self.config
+        runner = cfg.runner
+        obs, info = env.reset(seed=seed)
         batch_size = cfg.learner.batch_size
         warmup = max(batch_size, runner.min_replay_before_learning)
-        rewards_sum, dts, losses, collisions = 0.0, [], [], 0
+        rewards_sum, dts, losses, collisions, agreements = 0.0, [], [], 0, []
         step_reward = EpisodeReward(self.reward_task, self.reward_config, info)
+        shaping = cfg.shaping if cfg.shaping is not None and cfg.shaping.active else None
+        folder = NStepFolder(cfg.learner.n_step, cfg.learner.gamma) if cfg.learner.n_step > 1 else None
+        want_labels = self.expert is not None and margin_weight > 0.0
         end_reason, steps = "step_limit", 0
-        for t in range(stage.steps_per_episode):
+        for t in range(max_steps):
             q = self.algo.q_values(obs)  # [n, 5]
-            actions = choose_actions(q, temperature, self.explore_rng, runner)
+            labels = self.expert.actions(env, obs) if want_labels else None  # [n] the expert, on the ground truth
+            if labels is not None and log_agreement:
+                agreements.append(float(np.mean(q.argmax(axis=1) == labels)))
+            actions = act(q, labels)
             alive = info["alive"]
             prev_positions = info["poses"][:, :2]
             next_obs, terminated, truncated, info = env.step(actions)
             reward = step_reward.step(prev_positions, info)  # [n]
+            if shaping is not None:
+                reward = reward + shaping_terms(shaping, cfg.learner.gamma, info["discrepancy_prev"],
+                                                info["discrepancy"], next_obs, self.contract)
             live = np.flatnonzero(alive)
-            self.replay.add_batch(obs[live], actions[live], reward[live], next_obs[live], np.full(live.size, terminated))
-            beta = linear_beta((episode + t / stage.steps_per_episode) / stage.episodes, cfg.replay.beta_start, cfg.replay.beta_end)
+            if folder is None:
+                self.replay.add_batch(obs[live], actions[live], reward[live], next_obs[live], np.full(live.size, terminated),
+                                      **({} if labels is None else {"expert_action": labels[live]}))
+            else:
+                for f in folder.push(obs, actions, reward, next_obs, alive, labels, terminated):
+                    self.replay.add_batch(f.obs, f.action, f.reward, f.next_obs, f.terminated,
+                                          **({} if f.expert_action is None else {"expert_action": f.expert_action}))
+            beta = beta_at(t)
             if len(self.replay) >= warmup:
-                for _ in range(runner.updates_per_step):
+                for _ in range(updates_per_step):
                     batch = self.replay.sample(batch_size, beta)
-                    stats = self.algo.update(batch)
+                    if margin_weight > 0.0:
+                        stats = self.algo.update(batch, margin_weight=margin_weight, margin_m=cfg.expert.margin_m)
+                    else:
+                        stats = self.algo.update(batch)
                     self.replay.update_priorities(batch.indices, stats["td_errors"])
                     losses.append(stats["loss"])
             rewards_sum += float(reward[live].sum())
@@ -283,10 +338,11 @@ class Trainer:
             if terminated or truncated:
                 end_reason = info["end_reason"]
                 break
+        if agreements:
+            log.info("imitation episode %d: the student's greedy action was the expert's %.0f%% of the time",
+                     row["episode"], 100 * np.mean(agreements))
         return EpisodeMetrics(
-            stage=stage_idx + 1,
-            episode=episode + 1,
-            robots=stage.robots,
+            **row,
             mean_joint_reward=rewards_sum / max(steps, 1),
             mean_discrepancy_per_robot=float(np.mean(dts)),
             min_discrepancy_per_robot=float(np.min(dts)),
@@ -294,11 +350,61 @@ class Trainer:
             steps=steps,
             collisions=collisions,
             end_reason=end_reason,
-            temperature=temperature,
-            fault_profile=profile,
             mean_loss=float(np.mean(losses)) if losses else float("nan"),
             wall_s=self._wall_offset_s + (time.monotonic() - started),
         )
+
+    # ---- the imitation phase (training.imitation) ------------------------------------------------
+    def _run_imitation(self, started: float, max_episodes: int | None) -> int:
+        """DAgger episodes (metrics stage 0) until done or ``max_episodes``; returns how many ran."""
+        cfg, ex = self.config, self.config.expert
+        assert ex is not None and self.expert is not None
+        self.algo.set_learning_rate(ex.dagger_learning_rate)
+        done_here = 0
+        default_robots = cfg.stages[0].robots if cfg.stages else 2
+        while self.imitation_done < ex.dagger_episodes:
+            if max_episodes is not None and done_here >= max_episodes:
+                self.save_checkpoint()
+                return done_here
+            k = self.imitation_done
+            robots, mix = ex.robots(k, default_robots), ex.mix(k)
+            profiles, spreads = cfg.runner.fault_profiles, ex.dagger_spread_factors
+            profile = profiles[int(self.expert_rng.integers(len(profiles)))] if len(profiles) > 1 else profiles[0]
+            spread = spreads[int(self.expert_rng.integers(len(spreads)))] if spreads else None
+            env = self._imitation_env(robots, profile, spread)
+            row = self._play(
+                env, int(np.random.SeedSequence([cfg.seed, 0x1A17, k]).generate_state(1)[0]), ex.dagger_steps,
+                act=lambda q, labels: mix_actions(labels, q.argmax(axis=1), mix, self.expert_rng),  # student: greedy
+                beta_at=lambda t: linear_beta((k + t / ex.dagger_steps) / ex.dagger_episodes,
+                                              cfg.replay.beta_start, cfg.replay.beta_end),
+                updates_per_step=ex.dagger_updates_per_step, margin_weight=ex.margin_weight,
+                row=dict(stage=0, episode=k + 1, robots=robots, temperature=0.0, fault_profile=profile),
+                started=started, log_agreement=True,
+            )
+            self.metrics.append(row)
+            self.imitation_done += 1
+            done_here += 1
+            if self.imitation_done == ex.dagger_episodes:
+                self.algo.sync_target()  # the RL stages (or the deliverable) start from the imitation's network
+                for env in self._envs.values():
+                    env.close()
+                self._envs.clear()
+                self.save_checkpoint()
+            elif self.imitation_done % cfg.runner.checkpoint_every_episodes == 0:
+                self.save_checkpoint()
+        return done_here
+
+    def _imitation_env(self, robots: int, profile: str, spread: float | None) -> SwarmEnv:
+        key = (robots, -1, profile, spread)  # -1: not a stage's step limit (imitation episodes)
+        if key not in self._envs:
+            stage = dataclasses.replace(self.config.stages[0], robots=robots) if self.config.stages else None
+            if stage is None:
+                from training.config import StageConfig
+
+                stage = StageConfig(robots=robots, episodes=1, steps_per_episode=1, initial_temperature=0.0, learning_rate=1e-3)
+            stage = dataclasses.replace(stage, steps_per_episode=self.config.expert.dagger_steps)
+            self._envs[key] = make_env(self.config, self.contract, stage, profile, spread)
+        return self._envs[key]
 
     # ---- files -------------------------------------------------------------------------------
     def _prepare_out_dir(self, *, resume: bool, force: bool) -> None:
@@ -358,6 +464,9 @@ class Trainer:
             "next_episode": self.next_episode,
             "metrics_csv": _metrics_csv(self.metrics, self.metrics_type),
         }
+        if self.expert is not None:  # absent without an expert: such checkpoints are as before
+            state["imitation_done"] = self.imitation_done
+            state["expert_rng"] = json.dumps(self.expert_rng.bit_generator.state)
         with atomic_output(self.out_dir / "checkpoint.pt") as tmp:
             torch.save(state, tmp)
         atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics, self.metrics_type))
@@ -374,6 +483,10 @@ class Trainer:
         self.explore_rng.bit_generator.state = json.loads(state["explore_rng"])
         self.next_stage = int(state["next_stage"])
         self.next_episode = int(state["next_episode"])
+        if self.expert is not None:
+            self.imitation_done = int(state.get("imitation_done", 0))
+            if "expert_rng" in state:
+                self.expert_rng.bit_generator.state = json.loads(state["expert_rng"])
         self.metrics = _metrics_from_csv(state["metrics_csv"], self.metrics_type)
         if self.metrics:
             self._wall_offset_s = self.metrics[-1].wall_s
@@ -381,12 +494,14 @@ class Trainer:
 
     @property
     def finished(self) -> bool:
-        """Every stage has played all its episodes."""
-        return self.next_stage >= len(self.config.stages)
+        """Every stage (and the imitation phase) has played all its episodes."""
+        imitation = self.config.expert.dagger_episodes if self.config.expert is not None else 0
+        return self.next_stage >= len(self.config.stages) and self.imitation_done >= imitation
 
     @property
     def episodes_planned(self) -> int:
-        return sum(stage.episodes for stage in self.config.stages)
+        imitation = self.config.expert.dagger_episodes if self.config.expert is not None else 0
+        return imitation + sum(stage.episodes for stage in self.config.stages)
 
     def save_model(self, *, partial: bool = False) -> Path:
         """model.pt: the deployable target network plus everything needed to trust it.
