@@ -45,7 +45,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim_bridge.sil.firmware_build import FIRMWARE_DIR, FUZZ_SANITIZED, LIBRARY_SOURCES, STANDIN, build  # noqa: E402
+from sim_bridge.sil.fitl.firmware_build import FIRMWARE_DIR, FUZZ_SANITIZED, LIBRARY_SOURCES, STANDIN, build  # noqa: E402
 
 TAU_S = 0.2
 WATCHDOG_S = 0.5

@@ -8,7 +8,7 @@
 #
 # The MAVLink C headers are generated into build/mavlink by pymavlink's mavgen from
 # ../runtime/links/dialect/swarm.xml (the repository's Python environment must be active).
-# The tests build the same sources through sim_bridge/sil/firmware_build.py, which keeps
+# The tests build the same sources through sim_bridge/sil/fitl/firmware_build.py, which keeps
 # these lists in step (tests/firmware/test_generated.py).
 
 ROOT := ..
@@ -45,7 +45,7 @@ fuzz-asan: $(BUILD)/swarm-fw-fuzz-asan
 
 $(HEADERS): $(ROOT)/runtime/links/dialect/swarm.xml
 	PYTHONPATH=$(ROOT) $(PYTHON) -c "from pathlib import Path; \
-	from sim_bridge.sil.firmware_build import generate_mavlink_headers as g; g(Path('$(BUILD)/mavlink'))"
+	from sim_bridge.sil.fitl.firmware_build import generate_mavlink_headers as g; g(Path('$(BUILD)/mavlink'))"
 
 $(BUILD)/swarm-fw-standin: $(HEADERS) $(SOURCES)
 	$(CC) $(HOST_FLAGS) $(LIB_SRCS) $(STANDIN_SRCS) -o $@ -lm

@@ -14,7 +14,7 @@ generated dialect, and the CAN identifier fields and body layouts from the very 
 tables :mod:`runtime.links.can_codec` packs with (each layout's field names are checked
 against the table's format here, so a changed table fails this script instead of drifting).
 The MAVLink message structs themselves come from pymavlink's C generator (mavgen) at build
-time; see ``sim_bridge/sil/firmware_build.py``.  ``tests/firmware/test_generated.py`` fails
+time; see ``sim_bridge/sil/fitl/firmware_build.py``.  ``tests/firmware/test_generated.py`` fails
 when the committed header differs from what this script writes.
 """
 

@@ -4,7 +4,7 @@
  * every twin step the bridge sends SENSE (the tick, the twin's clock, pose, distances); the
  * firmware then sends its SensorFrame at once (frames on demand), as the bridge's Python
  * emulation does.  Whenever the firmware sets its wheels this end sends WHEELS.  The layout's
- * one home is sim_bridge/sil/physics_port.py (docs/firmware.md, "The physics port").
+ * one home is sim_bridge/sil/fitl/physics_port.py (docs/firmware.md, "The physics port").
  *
  * With SENSE_RADIO the twin is also the radio: what the runtime broadcasts on the firmware link
  * (NeighbourStates, which the firmware ignores) goes to the bridge in RADIO messages, and what the

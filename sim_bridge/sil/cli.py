@@ -24,6 +24,7 @@ from runtime.cli_args import command, command_parser, fail, setup_logging
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import GUARD_CHOICES
 from runtime.protocol import SIL_HOST, SIL_PORT_BASE
+from sim_bridge.sil.fitl.physics_port import DEFAULT_PHYSICS_PORT
 
 __all__ = ["sim_main", "sil_main"]
 
@@ -47,6 +48,13 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
     else:
         p.add_argument("--task", default="dispersion", help="dispersion (default), square_lattice, aggregation or chain")
         p.add_argument("--robots", type=int, default=7, metavar="N", help="swarm size (default 7)")
+    p.add_argument("--no-settle-stop", action="store_true",
+                   help="run all K steps instead of ending when the swarm settles (the evaluation rule)")
+    p.add_argument("--cut-link", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
+                   help="fault injection: the robot's firmware link carries nothing from that tick on")
+    p.add_argument("--signing-key-file", type=Path, metavar="FILE",
+                   help="the swarm key for every link: MAVLink 2 signing or CAN authentication; refuse unsigned, "
+                        "forged, replayed frames")
     p.add_argument("--link", default="mavlink", metavar="LINK",
                    help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
                         "template with {id}, e.g. can:socketcan:vcan{id}")
@@ -74,7 +82,7 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
 def _ground_station(args: argparse.Namespace) -> tuple[list[str], Any]:
     """The checked ``--gcs`` addresses and ``--origin`` (a GeoOrigin or None); ConfigError (one line) if refused."""
     from runtime.links.mavlink_geo import parse_origin
-    from sim_bridge.sil.ground_station import check_gcs_address
+    from sim_bridge.sil.views.ground_station import check_gcs_address
 
     addresses = [check_gcs_address(a) for a in args.gcs]
     origin = parse_origin(args.origin) if args.origin is not None else None
@@ -86,10 +94,6 @@ def _ground_station(args: argparse.Namespace) -> tuple[list[str], Any]:
 
 def _common(p: argparse.ArgumentParser) -> None:
     _episode_options(p, required=True)
-    p.add_argument("--no-settle-stop", action="store_true",
-                   help="run all K steps instead of ending when the swarm settles (the evaluation rule)")
-    p.add_argument("--cut-link", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
-                   help="fault injection: the robot's firmware link carries nothing from that tick on")
     p.add_argument("--answer-timeout-s", type=float, default=2.0, metavar="S",
                    help="lockstep: wait this long for each robot's answers before it holds still (default 2)")
     p.add_argument("--join-timeout-s", type=float, default=None, metavar="S",
@@ -115,7 +119,6 @@ def _sim_parser() -> argparse.ArgumentParser:
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true", help="step when every robot has answered (deterministic)")
     mode.add_argument("--realtime", action="store_true", help="step every tau of wall time (default)")
-    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="the swarm key: MAVLink 2 signing or CAN authentication; refuse unsigned, forged, replayed frames")
     p.add_argument("--insecure", action="store_true",
                    help="allow unsigned links on addresses other machines can reach (loud warning)")
     p.add_argument("--json", type=Path, default=Path("swarm-sim-summary.json"), metavar="FILE",
@@ -128,11 +131,22 @@ def _sim_parser() -> argparse.ArgumentParser:
                         "(the C firmware's swarm-fw-standin --physics) get their robots' physics, and on MAVLink the "
                         "radio, from the twin over the physics port and talk to the runtimes themselves (real time)")
     p.add_argument("--physics-port", type=int, default=None, metavar="P",
-                   help="--firmware external: the physics port on 127.0.0.1 (default 14590)")
+                   help="--firmware external: the physics port on %s (default %d)" % (SIL_HOST, DEFAULT_PHYSICS_PORT))
     from sim_bridge.sil.views import add_view_options
 
     add_view_options(p, animation=False)
     return p
+
+
+def _firmware_side(args: argparse.Namespace) -> Any:
+    """The bridge's firmware side (``sim_bridge.sil.bridge.FirmwareSide``), chosen here once."""
+    if args.firmware == "external":  # firmware in the loop: the twin's physics (and radio) on the physics port
+        from sim_bridge.sil.fitl.side import PhysicsPortSide
+
+        return PhysicsPortSide(DEFAULT_PHYSICS_PORT if args.physics_port is None else args.physics_port)
+    from sim_bridge.sil.emulated import EmulatedSide
+
+    return EmulatedSide()
 
 
 @command("swarm-sim")
@@ -174,23 +188,11 @@ def sim_main(argv: list[str] | None = None) -> int:
                 tick_file = open(check_output_path(args.tick_log), "w", buffering=1, encoding="utf-8")
             except OSError as exc:
                 raise ConfigError(f"cannot write --tick-log {args.tick_log}: {exc.strerror or exc}") from None
-        if args.firmware == "external":  # sim_bridge.sil.external_firmware: the twin's physics only
-            from sim_bridge.sil.external_firmware import external_bridge
-            from sim_bridge.sil.physics_port import DEFAULT_PHYSICS_PORT
-
-            bridge = external_bridge(config, args.physics_port or DEFAULT_PHYSICS_PORT, record=args.record,
-                                     live_view=args.live_view, mcap=args.mcap, ground_stations=gcs_addresses).open()
-        else:
-            bridge = Bridge(config).open()
+        bridge = Bridge(config, side=_firmware_side(args)).open()
         try:
-            live_url = attach_views(bridge.observers, run=config.describe(bridge.fault_profile.name),
-                                    live_view=args.live_view, mcap=args.mcap)
-            from sim_bridge.sil.ground_station import GroundStationFeed
-
-            for address in gcs_addresses:  # observers: the run's finish and close reach them
-                bridge.observers.add(GroundStationFeed(address, config.n_robots, origin, bridge.contract))
+            live_url = attach_views(bridge.observers, run=config.describe(), live_view=args.live_view, mcap=args.mcap,
+                                    gcs=gcs_addresses, origin=origin)
         except BaseException:
-            bridge.observers.close(raise_errors=False)
             bridge.close()
             raise
     except SwarmError as exc:
@@ -240,7 +242,6 @@ def sim_main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         return fail(prog, str(exc), 1)
     finally:
-        bridge.observers.close(raise_errors=False)
         bridge.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
@@ -264,16 +265,12 @@ def _sil_parser() -> argparse.ArgumentParser:
                    help="the runtimes' safety guard (default on, as on robots)")
     p.add_argument("--lockstep", action="store_true", help="deterministic: the twin steps when every robot answered "
                                                           "(default: real time, tau = 0.2 s)")
-    p.add_argument("--signing-key-file", type=Path, metavar="FILE", help="the swarm key for every link: MAVLink 2 signing or CAN authentication")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the report (per tick trajectory included) as JSON")
     p.add_argument("--figure", type=Path, metavar="FILE.png", help="write the top-view trajectory figure")
-    p.add_argument("--no-settle-stop", action="store_true", help="run all K steps instead of ending when settled")
     p.add_argument("--kill", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
                    help="fault injection: SIGKILL the robot's runtime at that tick")
     p.add_argument("--restart", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
                    help="fault injection: start the robot's runtime again at that tick")
-    p.add_argument("--cut-link", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
-                   help="fault injection: cut the robot's firmware link at that tick")
     p.add_argument("--neighbour-link", metavar="ADDR", default=None,
                    help="runtimes broadcast neighbour states on this shared link (e.g. mavlink:mcast:239.0.0.1:14550) "
                         "instead of through the bridge's radio; real time, no message faults")
@@ -316,14 +313,14 @@ def sil_main(argv: list[str] | None = None) -> int:
             origin=args.origin, firmware=args.firmware,
         )
         if args.listen is not None:  # the bridge's own links: the same opt-in swarm-sim asks for
-            listening = config.bridge_config().plan
+            listening = config.plan
             require_signing([listening.bridge_address(k) for k in range(1, config.n_robots + 1)],
                             signed=config.signing_key_file is not None, insecure=args.insecure,
                             key_option="--signing-key-file")
     except SwarmError as exc:
         return fail(prog, str(exc))
     try:
-        plan = config.bridge_config().plan
+        plan = config.plan
         exposed = non_local_addresses([*(plan.runtime_address(k) for k in range(1, config.n_robots + 1)),
                                        config.neighbour_link])
     except SwarmError:

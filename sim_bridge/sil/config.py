@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import errno
 import socket
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
+from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError
 from runtime.messages import MAX_ROBOT_ID
 from runtime.protocol import CAN_UDP_GROUP, FIRMWARE_TIMEOUT_S, HEARTBEAT_PERIOD_S, SIL_HOST, SIL_PORT_BASE, check_port_base, sil_firmware_address
@@ -25,7 +28,8 @@ from sim_bridge.world.twin import MAX_ROBOTS, MIN_ROBOTS
 if TYPE_CHECKING:
     from runtime.links import Link
 
-__all__ = ["BridgeConfig", "LinkPlan", "link_plan", "check_listen_host", "WILDCARD_HOSTS"]
+__all__ = ["BridgeConfig", "LinkPlan", "SilConfig", "link_plan", "check_listen_host", "free_port_base",
+           "WILDCARD_HOSTS"]
 
 #: Listen addresses meaning "every interface of this machine" (a runtime here reaches them on loopback).
 WILDCARD_HOSTS = {"0.0.0.0": "127.0.0.1", "::": "::1"}
@@ -164,6 +168,7 @@ class BridgeConfig:
     per robot (:func:`runtime.recording.robot_recording_path`: ``sil.tlog`` ->
     ``sil.robot1.tlog``, ...), for ``swarm-replay``.  ``listen_host``: where a MAVLink bridge's
     robot links listen (``swarm-sim --listen``; default 127.0.0.1, this machine only).
+    ``faults``: the fault profile; a preset name or a ``.toml`` path is loaded here, once.
     """
 
     task: str
@@ -171,7 +176,7 @@ class BridgeConfig:
     link: str = "mavlink"
     port_base: int | None = None
     lockstep: bool = False
-    faults: str | FaultProfile = "none"
+    faults: FaultProfile = field(default_factory=lambda: load_fault_profile("none"))
     seed: int = 0
     max_steps: int = 200
     stop_when_settled: bool = True
@@ -188,6 +193,8 @@ class BridgeConfig:
     listen_host: str = SIL_HOST
 
     def __post_init__(self) -> None:
+        if not isinstance(self.faults, FaultProfile):  # every later use reads the resolved profile
+            object.__setattr__(self, "faults", load_fault_profile(self.faults))
         top = min(MAX_ROBOTS, MAX_ROBOT_ID)
         if isinstance(self.n_robots, bool) or not isinstance(self.n_robots, int) or not MIN_ROBOTS <= self.n_robots <= top:
             raise ConfigError(f"the twin runs {MIN_ROBOTS}..{top} robots; got {self.n_robots!r}")
@@ -203,12 +210,11 @@ class BridgeConfig:
         if self.signing_key is not None and (not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32):
             raise ConfigError("the signing key (the swarm key: MAVLink signing, CAN authentication) must be 32 bytes")
         if not self.relay:
-            profile = self.faults if isinstance(self.faults, FaultProfile) else load_fault_profile(self.faults)
             if self.lockstep:
                 raise ConfigError("lockstep needs the bridge as the radio (its rounds include the neighbour states); "
                                   "drop the neighbour link or use real time")
-            if profile.has_message_faults:
-                raise ConfigError(f"fault profile {profile.name!r} has message faults, which only the bridge's radio "
+            if self.faults.has_message_faults:
+                raise ConfigError(f"fault profile {self.faults.name!r} has message faults, which only the bridge's radio "
                                   "applies; drop the neighbour link or use a profile without message faults")
         for robot_id, tick in self.cut_links:
             if not (isinstance(robot_id, int) and 1 <= robot_id <= self.n_robots and isinstance(tick, int) and tick >= 0):
@@ -228,7 +234,7 @@ class BridgeConfig:
         """The evaluation protocol's episode: never ends on collision, completion or divergence."""
         return evaluation_env_config(self.task, self.n_robots, self.max_steps, self.faults)
 
-    def describe(self, faults_name: str) -> dict[str, Any]:
+    def describe(self) -> dict[str, Any]:
         """The run's settings as they open its summary (JSON-ready; the signing key itself is left out)."""
         return {
             "task": self.task,
@@ -236,7 +242,7 @@ class BridgeConfig:
             "mode": "lockstep" if self.lockstep else "realtime",
             "link": self.link,
             "link_plan": self.plan.describe(),
-            "faults": faults_name,
+            "faults": self.faults.name,
             "seed": self.seed,
             "env_seed": self.env_seed,
             "signing": self.signing_key is not None,
@@ -244,3 +250,94 @@ class BridgeConfig:
             "max_steps": self.max_steps,
             "cut_links": [list(c) for c in self.cut_links],
         }
+
+
+@dataclass(frozen=True)
+class SilConfig:
+    """One SIL episode.  ``seed`` is the run seed (the episode is test 0 of ``swarm-eval --seed``).
+
+    ``kill`` / ``restart`` / ``cut_links``: ``(robot_id, tick)`` pairs (see
+    :mod:`sim_bridge.sil.launcher`).  ``timeout_s``: wall-clock limit of the whole run (None: a limit from the
+    step count).  ``work_dir``: where logs go (None: a temporary folder, removed unless
+    ``keep_logs``).  ``answer_timeout_s``: lockstep, the bridge's wait for each robot's
+    answers; runtimes get a lockstep timeout above twice it.  ``neighbour_link``: runtimes
+    broadcast their NeighbourStates on this shared link (e.g. ``mavlink:mcast:239.0.0.1:14550``)
+    instead of through the bridge's radio (real time, no message faults).  ``runtime_log``:
+    runtimes write their per-tick JSONL (the latency figures come from it).
+    """
+
+    task: str = "dispersion"
+    n_robots: int = 7
+    link: str = "mavlink"
+    faults: str = "none"
+    steps: int = 200
+    seed: int = 0
+    lockstep: bool = False
+    model: Path | str | None = None  # an ONNX file, a C export folder, a rule: name, or None (the shipped policy)
+    port_base: int | None = None
+    signing_key_file: Path | None = None
+    kill: tuple[tuple[int, int], ...] = ()
+    restart: tuple[tuple[int, int], ...] = ()
+    cut_links: tuple[tuple[int, int], ...] = ()
+    stop_when_settled: bool = True
+    answer_timeout_s: float = 2.0
+    join_timeout_s: float = 120.0
+    timeout_s: float | None = None
+    work_dir: Path | None = None
+    keep_logs: bool = False
+    neighbour_link: str | None = None
+    runtime_log: bool = True
+    guard: bool = True  # the runtimes' safety guard (swarm-runtime --guard)
+    record: Path | None = None  # the bridge records each robot's link (runtime.recording; one file per robot)
+    live_view: str | None = None  # the bridge serves its live top view at HOST:PORT (sim_bridge.sil.views.live_view)
+    mcap: Path | None = None  # the bridge records the run as MCAP (sim_bridge.sil.views.mcap_log)
+    listen_host: str = SIL_HOST  # where the bridge's MAVLink robot links listen (swarm-sim --listen)
+    gcs: tuple[str, ...] = ()  # the bridge's ground-station feeds (sim_bridge.sil.views.ground_station)
+    origin: str | None = None  # LAT,LON of the world origin on the ground station's map (with gcs)
+    firmware: str = "emulated"  # "c": the reference C firmware in the loop (sim_bridge.sil.fitl.c_firmware)
+
+    @property
+    def plan(self) -> LinkPlan:
+        return link_plan(self.link, self.port_base, self.n_robots, self.listen_host)
+
+    def bridge_config(self, faults: FaultProfile, signing_key: bytes | None = None) -> BridgeConfig:
+        """The bridge's part, with the fault profile ``faults`` (resolved once, by the preflight)."""
+        return BridgeConfig(
+            task=self.task, n_robots=self.n_robots, link=self.link, port_base=self.port_base,
+            lockstep=self.lockstep, faults=faults, seed=self.seed, max_steps=self.steps,
+            stop_when_settled=self.stop_when_settled, answer_timeout_s=self.answer_timeout_s,
+            join_timeout_s=self.join_timeout_s, signing_key=signing_key, cut_links=self.cut_links,
+            relay=self.neighbour_link is None, listen_host=self.listen_host,
+        )
+
+    @property
+    def wall_limit_s(self) -> float:
+        if self.timeout_s is not None:
+            return self.timeout_s
+        per_tick = 1.0 if self.lockstep else CONTRACT_V1.tau_s * 1.5
+        return self.join_timeout_s + 60.0 + self.steps * per_tick
+
+
+
+
+def free_port_base(n_robots: int, *, low: int = 20000, high: int = 60000, attempts: int = 200, step: int = 1,
+                   first: int = 1) -> int:
+    """A port base (a multiple of ``step``) whose ports base+first..base+n are free on the SIL host now (tests)."""
+    rng = np.random.default_rng()
+    for _ in range(attempts):
+        base = int(rng.integers(-(-low // step), (high - n_robots - 1) // step)) * step
+        socks: list[socket.socket] = []
+        try:
+            for port in range(base + first, base + n_robots + 1):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind((SIL_HOST, port))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    from runtime.links import LinkError
+
+    raise LinkError(f"no free block of {n_robots} UDP ports found in {low}..{high}")

@@ -15,12 +15,9 @@ from the in-process run; any other command is used as sent.
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
-import selectors
-import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -30,7 +27,7 @@ from runtime.identity import InstanceWatch
 from runtime.links import Link, LinkError
 from runtime.messages import Heartbeat, Record, RobotStatus, Role, SensorFrame, WheelCommand
 
-__all__ = ["FirmwareEmulator", "FirmwareSet", "CommandSnap", "SHUTDOWN_REPEATS"]
+__all__ = ["FirmwareEmulator", "CommandSnap", "SHUTDOWN_REPEATS", "SHUTDOWN_GAP_S"]
 
 log = logging.getLogger(__name__)
 
@@ -124,10 +121,6 @@ class FirmwareEmulator:
     def send_heartbeat(self, seq: int) -> bool:
         return self.send(Heartbeat(robot_id=self.robot_id, seq=seq, role=Role.FIRMWARE, status=self.status))
 
-    def send_marker(self, t: int) -> bool:
-        """Send the lockstep round marker (:meth:`marker`)."""
-        return self.send(self.marker(t))
-
     def send_shutdown(self, seq: int) -> bool:
         """Say that this firmware goes away for good (the episode is over): its runtime stops and exits.
 
@@ -219,6 +212,11 @@ class FirmwareEmulator:
         return (self.latest if f > 0.0 else None), min(1.0, max(0.0, f))
 
     # ---- report -----------------------------------------------------------------------------
+    @property
+    def duplicates(self) -> int:
+        """Heartbeats of a second runtime speaking for this robot's id."""
+        return self.instances.duplicates
+
     def summary(self, address: str) -> dict[str, Any]:
         return {
             "robot_id": self.robot_id,
@@ -233,88 +231,6 @@ class FirmwareEmulator:
             "final_status": self.status.name,
             "link": self.link.stats.as_dict(),
         }
-
-
-class FirmwareSet:
-    """Every robot's :class:`FirmwareEmulator` and one selector that waits on all their links.
-
-    ``open_link(robot_id)`` opens robot ``robot_id``'s link (robots 1..n); a link without a
-    file descriptor makes :meth:`pump` poll every link instead of waiting on the selector.
-    ``answer_duplicates`` goes to every emulator.
-    """
-
-    def __init__(self, n_robots: int, open_link: Callable[[int], Link], *, answer_duplicates: bool = False) -> None:
-        self.robots: list[FirmwareEmulator] = []
-        self._selector: selectors.BaseSelector | None = selectors.DefaultSelector()
-        self._polled = False
-        try:
-            for k in range(n_robots):
-                link = open_link(k + 1)
-                self.robots.append(FirmwareEmulator(k + 1, link, answer_duplicates=answer_duplicates))
-                fd = link.fileno()
-                if fd < 0:
-                    self._polled = True
-                else:
-                    self._selector.register(fd, selectors.EVENT_READ, k)
-        except BaseException:
-            self.close()
-            raise
-
-    def __getitem__(self, k: int) -> FirmwareEmulator:
-        return self.robots[k]
-
-    def __iter__(self) -> Iterator[FirmwareEmulator]:
-        return iter(self.robots)
-
-    def __len__(self) -> int:
-        return len(self.robots)
-
-    def pump(self, timeout_s: float, on_record: Callable[[int, Record], None]) -> None:
-        """Wait up to ``timeout_s`` for traffic on any link; hand each record to ``on_record(k, record)``."""
-        timeout_s = max(0.0, timeout_s)
-        ready: Iterable[int]
-        if self._selector is not None and not self._polled:
-            ready = [key.data for key, _ in self._selector.select(timeout_s)]
-        else:
-            ready = range(len(self.robots))
-            if timeout_s:
-                time.sleep(min(timeout_s, 0.001))
-        for k in ready:
-            r = self.robots[k]
-            try:
-                records = r.link.recv_all()
-            except LinkError as exc:
-                r.send_errors += 1
-                log.warning("robot %d: receive failed: %s", r.robot_id, exc)
-                continue
-            for record in records:
-                on_record(k, record)
-
-    def announce_shutdown(self, cut: Iterable[int] = (), seq: int = 0) -> None:
-        """Tell every runtime that the episode is over (:meth:`FirmwareEmulator.send_shutdown`), but over ``cut`` links.
-
-        ``cut``: twin robot indices whose link carries nothing (fault injection).  Sent
-        :data:`SHUTDOWN_REPEATS` times, :data:`SHUTDOWN_GAP_S` apart; a failure is counted, never
-        raised.  After :meth:`close` there is nobody left to tell.
-        """
-        skipped = set(cut)
-        chosen = [robot for k, robot in enumerate(self.robots) if k not in skipped]
-        for repeat in range(SHUTDOWN_REPEATS):
-            if repeat:
-                time.sleep(SHUTDOWN_GAP_S)
-            for robot in chosen:
-                with contextlib.suppress(Exception):  # a link closed under us: nothing left to tell
-                    robot.send_shutdown(seq)
-
-    def close(self) -> None:
-        for robot in self.robots:
-            with contextlib.suppress(Exception):
-                robot.link.close()
-        self.robots = []
-        if self._selector is not None:
-            with contextlib.suppress(Exception):
-                self._selector.close()
-            self._selector = None
 
 
 class CommandSnap:

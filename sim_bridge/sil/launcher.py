@@ -44,15 +44,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_write_text, check_output_path
 from runtime.links import LinkError, open_link
 from runtime.protocol import SIL_HOST
-from sim_bridge.sil import c_firmware
-from sim_bridge.sil.config import BridgeConfig, LinkPlan
+from sim_bridge.sil.config import BridgeConfig, LinkPlan, SilConfig, free_port_base
+from sim_bridge.sil.fitl.c_firmware import CFirmware
 from sim_bridge.sil.processes import GRACE_S, Child, ChildProcesses
 from sim_bridge.sil.views import bridge_view_argv
 from sim_bridge.sil.report import (
@@ -65,7 +63,8 @@ from sim_bridge.sil.report import (
 )
 from sim_bridge.world.faults import load_fault_profile
 
-__all__ = ["SilConfig", "SilError", "SilRun", "preflight", "run_sil", "free_port_base"]
+__all__ = ["FIRMWARE_CHOICES", "EmulatedFirmware", "SilConfig", "SilError", "SilRun", "firmware_choice", "preflight",
+           "run_sil", "free_port_base"]
 
 log = logging.getLogger(__name__)
 
@@ -77,67 +76,6 @@ _SUMMARY_WAIT_S = 30.0
 
 class SilError(SwarmError):
     """The SIL run failed after it started (bridge crashed, wall-clock limit, ...)."""
-
-
-@dataclass(frozen=True)
-class SilConfig:
-    """One SIL episode.  ``seed`` is the run seed (the episode is test 0 of ``swarm-eval --seed``).
-
-    ``kill`` / ``restart`` / ``cut_links``: ``(robot_id, tick)`` pairs (see the module
-    docstring).  ``timeout_s``: wall-clock limit of the whole run (None: a limit from the
-    step count).  ``work_dir``: where logs go (None: a temporary folder, removed unless
-    ``keep_logs``).  ``answer_timeout_s``: lockstep, the bridge's wait for each robot's
-    answers; runtimes get a lockstep timeout above twice it.  ``neighbour_link``: runtimes
-    broadcast their NeighbourStates on this shared link (e.g. ``mavlink:mcast:239.0.0.1:14550``)
-    instead of through the bridge's radio (real time, no message faults).  ``runtime_log``:
-    runtimes write their per-tick JSONL (the latency figures come from it).
-    """
-
-    task: str = "dispersion"
-    n_robots: int = 7
-    link: str = "mavlink"
-    faults: str = "none"
-    steps: int = 200
-    seed: int = 0
-    lockstep: bool = False
-    model: Path | str | None = None  # an ONNX file, a C export folder, a rule: name, or None (the shipped policy)
-    port_base: int | None = None
-    signing_key_file: Path | None = None
-    kill: tuple[tuple[int, int], ...] = ()
-    restart: tuple[tuple[int, int], ...] = ()
-    cut_links: tuple[tuple[int, int], ...] = ()
-    stop_when_settled: bool = True
-    answer_timeout_s: float = 2.0
-    join_timeout_s: float = 120.0
-    timeout_s: float | None = None
-    work_dir: Path | None = None
-    keep_logs: bool = False
-    neighbour_link: str | None = None
-    runtime_log: bool = True
-    guard: bool = True  # the runtimes' safety guard (swarm-runtime --guard)
-    record: Path | None = None  # the bridge records each robot's link (runtime.recording; one file per robot)
-    live_view: str | None = None  # the bridge serves its live top view at HOST:PORT (sim_bridge.sil.live_view)
-    mcap: Path | None = None  # the bridge records the run as MCAP (sim_bridge.sil.mcap_log)
-    listen_host: str = SIL_HOST  # where the bridge's MAVLink robot links listen (swarm-sim --listen)
-    gcs: tuple[str, ...] = ()  # the bridge's ground-station feeds (sim_bridge.sil.ground_station)
-    origin: str | None = None  # LAT,LON of the world origin on the ground station's map (with gcs)
-    firmware: str = "emulated"  # "c": the reference C firmware in the loop (sim_bridge.sil.c_firmware)
-
-    def bridge_config(self, signing_key: bytes | None = None) -> BridgeConfig:
-        return BridgeConfig(
-            task=self.task, n_robots=self.n_robots, link=self.link, port_base=self.port_base,
-            lockstep=self.lockstep, faults=self.faults, seed=self.seed, max_steps=self.steps,
-            stop_when_settled=self.stop_when_settled, answer_timeout_s=self.answer_timeout_s,
-            join_timeout_s=self.join_timeout_s, signing_key=signing_key, cut_links=self.cut_links,
-            relay=self.neighbour_link is None, listen_host=self.listen_host,
-        )
-
-    @property
-    def wall_limit_s(self) -> float:
-        if self.timeout_s is not None:
-            return self.timeout_s
-        per_tick = 1.0 if self.lockstep else CONTRACT_V1.tau_s * 1.5
-        return self.join_timeout_s + 60.0 + self.steps * per_tick
 
 
 @dataclass(frozen=True)
@@ -160,11 +98,11 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
 
     if isinstance(config.steps, bool) or not isinstance(config.steps, int) or config.steps < 1:
         raise ConfigError(f"--steps must be an integer >= 1; got {config.steps!r}")
-    load_fault_profile(config.faults)
     key = None
     if config.signing_key_file is not None:
         key = load_signing_key(None, config.signing_key_file)
-    bridge = config.bridge_config(key)  # robot count, task, link form, cut links
+    # robot count, task, link form, cut links; the fault profile, resolved here once
+    bridge = config.bridge_config(load_fault_profile(config.faults), key)
     plan = bridge.plan
     n = config.n_robots
     for name, pairs in (("--kill", config.kill), ("--restart", config.restart)):
@@ -218,24 +156,36 @@ def _probe_links(plan: LinkPlan, n: int) -> None:
         link.close()
 
 
-def free_port_base(n_robots: int, *, low: int = 20000, high: int = 60000, attempts: int = 200) -> int:
-    """A port base whose ports base+1..base+n are all free on 127.0.0.1 right now (tests, benchmarks)."""
-    rng = np.random.default_rng()
-    for _ in range(attempts):
-        base = int(rng.integers(low, high - n_robots - 1))
-        socks: list[socket.socket] = []
-        try:
-            for k in range(1, n_robots + 1):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind((SIL_HOST, base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise LinkError(f"no free block of {n_robots} UDP ports found in {low}..{high}")
+# ---- the firmware: chosen once ------------------------------------------------------------------
+class EmulatedFirmware:
+    """``swarm-sil --firmware emulated``: the bridge plays every robot's firmware (and records its links)."""
+
+    name = "emulated"
+
+    def prepare(self, config: SilConfig) -> SilConfig:
+        return config
+
+    def bridge_argv(self, config: SilConfig, plan: LinkPlan) -> list[str]:
+        return ["--record", str(Path(config.record).resolve())] if config.record is not None else []
+
+    def runtime_argv(self, config: SilConfig, robot_id: int, suffix: str) -> list[str]:
+        return []
+
+    def start(self, spawn: Callable[..., Child], config: SilConfig, plan: LinkPlan, work_dir: Path) -> None:
+        """Nothing to start beside the runtimes."""
+
+    def merge_counters(self, summary: dict[str, Any], work_dir: Path) -> None:
+        """The bridge's summary has each link's counters already."""
+
+
+#: ``swarm-sil --firmware``: who plays every robot's firmware
+FIRMWARE_CHOICES = {"emulated": EmulatedFirmware, "c": CFirmware}
+
+
+def firmware_choice(name: str) -> EmulatedFirmware | CFirmware:
+    if name not in FIRMWARE_CHOICES:
+        raise ConfigError(f"unknown firmware {name!r}; valid: {', '.join(FIRMWARE_CHOICES)}")
+    return FIRMWARE_CHOICES[name]()
 
 
 # ---- the run -------------------------------------------------------------------------------------
@@ -258,7 +208,8 @@ class SilRun:
     """
 
     def __init__(self, config: SilConfig, contract: Contract = CONTRACT_V1) -> None:
-        self.config = c_firmware.prepare(config)  # as given, or ready for the C firmware
+        self.firmware = firmware_choice(config.firmware)
+        self.config = self.firmware.prepare(config)
         self.contract = contract
         self.run_id = uuid.uuid4().hex[:12]
         self._checked: _Checked | None = None
@@ -309,7 +260,7 @@ class SilRun:
         try:
             self._start_bridge()
             self._wait_ready()
-            c_firmware.start_firmware(self)  # --firmware c: one C firmware process per robot
+            self.firmware.start(self._children.spawn, self.config, self._checked.plan, self.work_dir)
             for robot_id in range(1, cfg.n_robots + 1):
                 if self._interrupted.is_set():
                     raise KeyboardInterrupt
@@ -322,7 +273,6 @@ class SilRun:
         checked = self._checked
         assert checked is not None and self.work_dir is not None
         cfg = self.config
-        b = checked.bridge
         argv = [
             sys.executable, "-m", "sim_bridge.sil.cli",
             "--task", cfg.task, "--robots", str(cfg.n_robots), "--link", cfg.link,
@@ -331,9 +281,7 @@ class SilRun:
             "--answer-timeout-s", str(cfg.answer_timeout_s), "--join-timeout-s", str(cfg.join_timeout_s),
             "--json", str(self.work_dir / "bridge.json"), "--tick-log", str(self.work_dir / "ticks.jsonl"), "--quiet",
         ]
-        if b.port_base is not None:
-            argv += ["--port-base", str(b.port_base)]
-        elif checked.plan.port_base is not None:
+        if checked.plan.port_base is not None:  # as given, or the layout's default
             argv += ["--port-base", str(checked.plan.port_base)]
         if cfg.signing_key_file is not None:
             argv += ["--signing-key-file", str(cfg.signing_key_file)]
@@ -343,8 +291,6 @@ class SilRun:
             argv.append("--no-settle-stop")
         if cfg.neighbour_link is not None:
             argv.append("--no-relay")
-        if cfg.record is not None:
-            argv += ["--record", str(Path(cfg.record).resolve())]
         for robot_id, tick in cfg.cut_links:
             argv += ["--cut-link", f"{robot_id}@{tick}"]
         argv += bridge_view_argv(cfg.live_view, cfg.mcap)
@@ -354,7 +300,7 @@ class SilRun:
             argv += ["--gcs", address]
         if cfg.origin is not None:
             argv += ["--origin", cfg.origin]
-        argv += c_firmware.bridge_arguments(self)  # --firmware c: the bridge keeps only the physics
+        argv += self.firmware.bridge_argv(cfg, checked.plan)
         self._bridge = self._children.spawn("bridge", None, argv, self.work_dir / "bridge.log")
 
     def _wait_ready(self) -> None:
@@ -399,6 +345,7 @@ class SilRun:
         if cfg.neighbour_link is not None:
             argv += ["--neighbour-link", cfg.neighbour_link]
         argv += ["--guard", "on" if cfg.guard else "off"]
+        argv += self.firmware.runtime_argv(cfg, robot_id, suffix)
         if not cfg.runtime_log:
             del argv[argv.index("--log"): argv.index("--log") + 2]
         self._runtimes[robot_id] = self._children.spawn(
@@ -516,7 +463,7 @@ class SilRun:
         assert self.work_dir is not None and self._bridge is not None
         summary = read_bridge_summary(self.work_dir / "bridge.json")
         if summary is not None:
-            c_firmware.merge_firmware_counters(summary, self.work_dir, self.config.n_robots)
+            self.firmware.merge_counters(summary, self.work_dir)
         if summary is None:
             raise SilError(f"the bridge wrote no summary (exit code {self._bridge.proc.returncode}): "
                            f"{self._bridge.tail()}")

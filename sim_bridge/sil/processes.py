@@ -97,16 +97,17 @@ class ChildProcesses:
     """Every process one run started, tagged with the run's id; stops and reaps them all.
 
     Make it in the thread that will start the children: the kernel's parent-death signal is per
-    thread.
+    thread.  ``env``: the children's environment (default: this process's), tagged.
     """
 
-    def __init__(self, run_id: str) -> None:
+    def __init__(self, run_id: str, env: dict[str, str] | None = None) -> None:
         self.run_id = run_id
         self.children: list[Child] = []
         self._hook = _death_signal_hook()
+        self._base_env = env
 
     def _env(self) -> dict[str, str]:
-        env = dict(os.environ)
+        env = dict(os.environ if self._base_env is None else self._base_env)
         env[RUN_TAG_ENV] = self.run_id
         env["PYTHONUNBUFFERED"] = "1"
         # one thread each: N processes share two cores; library thread pools would fight

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.sil.firmware_build import FUZZ, FUZZ_SANITIZED, STANDIN
+from sim_bridge.sil.fitl.firmware_build import FUZZ, FUZZ_SANITIZED, STANDIN
 from tests.support.firmware import built
 from tests.support.network import udp_port_is_free
 from tests.support.processes import LEAK_GRACE_S, Processes

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from runtime.links.dialect import swarm as dialect
-from sim_bridge.sil import firmware_build
+from sim_bridge.sil.fitl import firmware_build
 
 ROOT = Path(__file__).resolve().parents[2]
 

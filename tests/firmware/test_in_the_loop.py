@@ -1,22 +1,32 @@
 """Firmware in the loop: the C firmware drives the twin's robots for real ``swarm-runtime`` processes.
 
 * the physics port: the Python end's layout, and the watchdog's fraction of a tick as the
-  emulated firmware applies it (:class:`sim_bridge.sil.external_firmware.ExternalFirmware`);
+  emulated firmware applies it (:class:`sim_bridge.sil.fitl.side.ExternalFirmware`);
 * ``swarm-sil --firmware c``: the bridge keeps the physics (and on MAVLink the radio, through
   the physics port), one C firmware process per robot talks to its runtime over MAVLink
-  (signed) and CAN; every tick every robot is driven and the swarm disperses.
+  (signed) and CAN; every tick every robot is driven and the swarm disperses;
+* the views work with the C firmware as with the emulated one: the live view serves the run,
+  the MCAP file records it (a cut link included), ``--record`` records each robot's link.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
+import json
+import socket
+import threading
+import urllib.request
+
 from runtime.messages import RobotStatus
-from sim_bridge.sil.external_firmware import ExternalFirmware
+from runtime.messages import SensorFrame, WheelCommand
+from runtime.recording_reader import read_recording
+from sim_bridge.sil.fitl.side import ExternalFirmware
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
-from sim_bridge.sil.physics_port import SENSE_ALIVE, Sense, Wheels, decode, encode_sense, encode_wheels
+from sim_bridge.sil.fitl.physics_port import SENSE_ALIVE, Sense, Wheels, decode, encode_sense, encode_wheels
 from tests.support.keys import write_key_file
 
 TAU = 0.2
@@ -46,6 +56,16 @@ def test_a_watchdog_stop_inside_a_tick_drives_only_the_part_of_it_before_the_sto
     assert fresh.wheel_input(0.0, TAU) == (None, 0.0) and fresh.missed == 1
 
 
+def test_swarm_sim_with_external_firmware_refuses_record_in_one_line(tmp_path, capsys):
+    from sim_bridge.sil.cli import sim_main
+
+    code = sim_main(["--task", "dispersion", "--robots", "2", "--firmware", "external", "--physics-port",
+                     str(free_port_base(1) + 1), "--record", str(tmp_path / "x.tlog"), "--json", str(tmp_path / "s.json")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--record with --firmware external" in err[0], err
+    assert not (tmp_path / "s.json").exists()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("link,signed", [("mavlink", True), ("can", False)], ids=["mavlink-signed", "can"])
 def test_swarm_sil_with_the_c_firmware_drives_every_robot_every_tick(standin_program, used_ports, tmp_path, link,
@@ -71,3 +91,61 @@ def test_swarm_sil_with_the_c_firmware_drives_every_robot_every_tick(standin_pro
     # a runtime in real time skips a frame that came late (counted; a loaded machine makes some): the twin
     # drove every robot every tick all the same (above); what no runtime may see is a bad frame
     assert all(r.ticks >= 15 and r.malformed == 0 and r.rejected == 0 for r in report.robots), report.robots
+
+
+@pytest.mark.slow
+def test_swarm_sil_with_the_c_firmware_serves_the_live_view_records_mcap_and_each_robots_link(
+        standin_program, used_ports, tmp_path):
+    """The views of the emulated rig, with the C firmware in the loop; robot 2's link is cut at tick 12."""
+    pytest.importorskip("mcap")
+    from tests.sim_bridge.test_mcap import _read
+
+    n, steps = 3, 25
+    base = free_port_base(n + 1) + 1
+    used_ports += [base + k for k in range(0, n + 1)]
+    with socket.socket() as probe:  # a free TCP port for the live view
+        probe.bind(("127.0.0.1", 0))
+        view_port = probe.getsockname()[1]
+    states: list[dict] = []
+    done = threading.Event()
+
+    def poll() -> None:  # the page's own request, while the run goes on
+        while not done.wait(0.1):
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{view_port}/state.json", timeout=2.0) as answer:
+                    states.append(json.load(answer))
+            except OSError:
+                pass  # not serving yet, or already gone
+
+    poller = threading.Thread(target=poll)
+    poller.start()
+    mcap_path, tlog = tmp_path / "fitl.mcap", tmp_path / "fitl.tlog"
+    try:
+        report = run_sil(SilConfig(task="dispersion", n_robots=n, steps=steps, stop_when_settled=False, port_base=base,
+                                   firmware="c", live_view=f"127.0.0.1:{view_port}", mcap=mcap_path, record=tlog,
+                                   cut_links=((2, 12),), work_dir=tmp_path / "logs", keep_logs=True))
+    finally:
+        done.set()
+        poller.join(5.0)
+    s = report.summary
+    assert report.ok, report.crashed
+    assert s["firmware"] == "external" and s["steps"] == steps
+
+    served = [st for st in states if st.get("tick")]
+    assert served and len(served[-1]["robots"]) == n, states[-3:]
+    assert max(st["tick"] for st in served) >= steps // 2
+
+    counts, _, messages, _ = _read(mcap_path)
+    assert counts["/swarm/ground_truth"] == steps + 1 and counts["/swarm/commands"] == steps
+    truth = [m for _, m in messages["/swarm/ground_truth"]]
+    poses = np.array([[[r["x_m"], r["y_m"], r["yaw_rad"]] for r in m["robots"]] for m in truth])
+    np.testing.assert_allclose(poses, np.asarray(s["trajectory"]))  # the twin's ground truth
+    assert [r["link_up"] for r in truth[-1]["robots"]] == [True, False, True]  # a cut link is down, as emulated
+    events = [(m["tick"], m["robot_id"], m["kind"]) for _, m in messages["/swarm/events"]]
+    assert {(0, k, "joined") for k in range(1, n + 1)} <= set(events) and (12, 2, "link_cut") in events, events
+
+    for robot_id in range(1, n + 1):  # each runtime recorded its robot's link
+        records = [e.record for e in read_recording(tmp_path / f"fitl.robot{robot_id}.tlog").entries]
+        frames = [r for r in records if isinstance(r, SensorFrame)]
+        assert len(frames) >= 10 and all(r.robot_id == robot_id for r in frames)
+        assert sum(isinstance(r, WheelCommand) for r in records) >= 10

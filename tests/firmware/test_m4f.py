@@ -13,7 +13,7 @@ import sys
 
 import pytest
 
-from sim_bridge.sil.firmware_build import FIRMWARE_DIR
+from sim_bridge.sil.fitl.firmware_build import FIRMWARE_DIR
 
 #: flash the library may take, with everything it links: a tenth of an STM32F407's 1 MB
 FLASH_BUDGET_BYTES = 100_000

@@ -155,6 +155,22 @@ def test_a_port_in_use_fails_when_the_bridge_opens_naming_the_port():
         pass
 
 
+def test_the_fault_profile_is_resolved_once_in_the_config_and_the_bridge_never_loads_it_again(monkeypatch):
+    import sim_bridge.sil.config
+    import sim_bridge.world.env
+
+    cfg = _config(n_robots=3, faults="mild")
+    assert isinstance(cfg.faults, FaultProfile) and cfg.describe()["faults"] == "mild"
+
+    def refuse(name):
+        raise AssertionError(f"fault profile {name!r} loaded again")
+
+    monkeypatch.setattr(sim_bridge.sil.config, "load_fault_profile", refuse)
+    monkeypatch.setattr(sim_bridge.world.env, "load_fault_profile", refuse)
+    with Bridge(cfg) as bridge:
+        assert bridge.fault_profile is cfg.faults and bridge.env.config.faults is cfg.faults
+
+
 # ---- lockstep -------------------------------------------------------------------------------------
 @pytest.mark.parametrize("link", ["mavlink", "can"])
 def test_lockstep_run_equals_the_in_process_run_tick_for_tick(link, tmp_path: Path):

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 from runtime.messages import Heartbeat, RobotStatus, Role
-from sim_bridge.sil.firmware import SHUTDOWN_REPEATS, FirmwareSet
+from sim_bridge.sil.emulated import EmulatedSide
+from sim_bridge.sil.firmware import SHUTDOWN_REPEATS
 from tests.support.links import memory_link
 
 
@@ -15,7 +16,8 @@ def test_every_robot_but_a_cut_one_hears_shutdown_a_few_times_and_nothing_after_
         recorders[robot_id] = recorder
         return link
 
-    robots = FirmwareSet(3, open_robot_link)
+    robots = EmulatedSide(open_robot_link)
+    robots.open_links(3)
     robots.announce_shutdown(cut={1})  # twin robot 1 = robot id 2: its link is cut
     shutdowns = {rid: [r for r in rec.sent if isinstance(r, Heartbeat)] for rid, rec in recorders.items()}
     for rid in (1, 3):

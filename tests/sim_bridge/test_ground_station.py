@@ -18,7 +18,7 @@ from runtime.links.mavlink_geo import GeoOrigin, parse_origin
 from runtime.links.locality import is_local_address
 from sim_bridge.sil.cli import sil_main, sim_main
 from sim_bridge.sil.config import link_plan
-from sim_bridge.sil.ground_station import GroundStationFeed, check_gcs_address
+from sim_bridge.sil.views.ground_station import GroundStationFeed, check_gcs_address
 from tests.support.network import free_udp_port
 
 ORIGIN = GeoOrigin(47.397742, 8.545594)

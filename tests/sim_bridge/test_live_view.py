@@ -22,7 +22,7 @@ import pytest
 from runtime.errors import ConfigError
 from sim_bridge.sil.bridge import Bridge, BridgeConfig
 from sim_bridge.sil.launcher import free_port_base
-from sim_bridge.sil.live_view import LiveView, parse_live_view_address
+from sim_bridge.sil.views.live_view import LiveView, parse_live_view_address
 from tests.sim_bridge.scripted_runtime import LinearPolicy, ScriptedRuntime
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

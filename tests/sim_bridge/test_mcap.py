@@ -12,8 +12,8 @@ from runtime.errors import ConfigError
 from runtime.messages import RobotStatus, WheelCommand
 from sim_bridge.sil.bridge import Bridge, BridgeConfig
 from sim_bridge.sil.launcher import free_port_base
-from sim_bridge.sil.mcap_log import TOPICS, McapRecorder
-from sim_bridge.sil.observe import EVENT_KINDS, EventTracker
+from sim_bridge.sil.views.mcap_log import TOPICS, McapRecorder
+from sim_bridge.sil.views.observe import EVENT_KINDS, EventTracker
 from tests.sim_bridge.scripted_runtime import LinearPolicy, ScriptedRuntime
 
 pytest.importorskip("mcap", reason="the mcap package (extra 'view') reads the recordings back")
@@ -44,7 +44,7 @@ def test_a_recorded_run_reads_back_with_every_topic_its_counts_and_its_events(tm
                           cut_links=((2, 8),))
     path = tmp_path / "run.mcap"
     with Bridge(config) as bridge:
-        recorder = bridge.observers.add(McapRecorder(path, run=config.describe("none")).start())
+        recorder = bridge.observers.add(McapRecorder(path, run=config.describe()).start())
         rts = [ScriptedRuntime(config.plan.runtime_address(k), k, LinearPolicy(1), lockstep=True,
                                mute_after_tick=5 if k == 3 else None) for k in range(1, n + 1)]
         for rt in rts:
@@ -102,7 +102,7 @@ def test_a_recorded_run_reads_back_with_every_topic_its_counts_and_its_events(tm
 
 
 def _firmware(n: int) -> list[SimpleNamespace]:
-    return [SimpleNamespace(heard=False, timeouts=0, status=RobotStatus.OK, instances=SimpleNamespace(duplicates=0))
+    return [SimpleNamespace(heard=False, timeouts=0, status=RobotStatus.OK, duplicates=0)
             for _ in range(n)]
 
 
@@ -131,7 +131,7 @@ def test_every_event_kind_is_read_from_the_firmware_state_once_when_it_changes()
     assert kinds(6, [drive[0], drive[1], stop]) == []
     up[1] = False
     alive[2] = False
-    fw[0].instances.duplicates = 1
+    fw[0].duplicates = 1
     assert sorted(kinds(7)) == [(1, "duplicate_id"), (2, "link_cut"), (3, "failed")]
     assert kinds(8) == []
     assert {k for k in EVENT_KINDS} == {"joined", "silent", "watchdog_stop", "watchdog_clear", "failsafe_stop",
@@ -141,7 +141,7 @@ def test_every_event_kind_is_read_from_the_firmware_state_once_when_it_changes()
 def test_mcap_without_the_package_is_refused_with_the_extra_to_install(monkeypatch, tmp_path):
     import importlib.util
 
-    from sim_bridge.sil import mcap_log
+    from sim_bridge.sil.views import mcap_log
 
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "mcap" else real(name, *a))

@@ -1,7 +1,7 @@
 """The reference C firmware in tests: building it, probing its library, running stand-in robots.
 
 * :func:`built` compiles a program of ``firmware/`` (cached; see
-  :mod:`sim_bridge.sil.firmware_build`) or skips the test when this machine has no C compiler.
+  :mod:`sim_bridge.sil.fitl.firmware_build`) or skips the test when this machine has no C compiler.
 * :func:`probe` runs the library on a script of line commands (``swarm-fw-fuzz probe``) and
   returns what it sent and printed; :func:`replay` runs it on a list of inputs and returns, per
   input, what each did (the counters it moved, the command it acted on).
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.sil.firmware_build import STANDIN, BuildTarget, build, compiler
+from sim_bridge.sil.fitl.firmware_build import STANDIN, BuildTarget, build, compiler
 
 __all__ = [
     "built",

@@ -11,7 +11,7 @@ topic                       schema                  one message ...
                                                     yaw, alive, link up, firmware status
 ``/swarm/commands``         ``swarm.WheelCommands`` per tick from tick 1: the command that drove
                                                     each robot (null fields: none did)
-``/swarm/events``           ``swarm.RobotEvent``    per event (:data:`sim_bridge.sil.observe.EVENT_KINDS`)
+``/swarm/events``           ``swarm.RobotEvent``    per event (:data:`sim_bridge.sil.views.observe.EVENT_KINDS`)
 ``/swarm/discrepancy``      ``swarm.Discrepancy``   per tick: D_T, D_T/n, collisions, answered
 ``/swarm/scene``            ``foxglove.SceneUpdate`` per tick: robots as cylinders, headings as
                                                     arrows, neighbour links as lines (Foxglove's 3D panel)
@@ -22,7 +22,7 @@ Times: a message's ``log_time`` is the run's start (wall clock, when tick 0 was 
 bridge observed the tick.  Metadata records ``swarm-run`` (the run's settings) and, at the end,
 ``swarm-end`` (end reason, steps, final D_T/n).
 
-:class:`McapRecorder` is a :class:`sim_bridge.sil.observe.TickObserver`: ``observe`` puts the
+:class:`McapRecorder` is a :class:`sim_bridge.sil.views.observe.TickObserver`: ``observe`` puts the
 snapshot on a queue; a thread of its own encodes and writes, so the disk never holds the
 bridge's pacing.  The file is written as the run goes (a killed run leaves a file without its
 summary section, which mcap's non-seeking reader still reads); :meth:`McapRecorder.close`
@@ -44,7 +44,7 @@ from typing import Any, BinaryIO
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
 from runtime.files import check_output_path
-from sim_bridge.sil.observe import EVENT_KINDS, TickSnapshot
+from sim_bridge.sil.views.observe import EVENT_KINDS, TickSnapshot
 from sim_bridge.world.top_view import neighbour_links
 
 __all__ = ["McapRecorder", "TOPICS", "check_mcap_available"]

@@ -48,30 +48,10 @@ from runtime.errors import ConfigError
 from runtime.links import LinkError
 from runtime.protocol import SIL_HOST
 
-__all__ = [
-    "DEFAULT_PHYSICS_PORT",
-    "MAGIC",
-    "VERSION",
-    "HELLO",
-    "WHEELS",
-    "SENSE",
-    "SENSE_POSE_VALID",
-    "SENSE_ALIVE",
-    "SENSE_LINK_CUT",
-    "SENSE_EPISODE_OVER",
-    "SENSE_RADIO",
-    "RADIO",
-    "encode_radio",
-    "WHEELS_RUNTIME_HEARD",
-    "Wheels",
-    "Sense",
-    "encode_sense",
-    "decode",
-    "encode_hello",
-    "encode_wheels",
-    "PhysicsPort",
-    "check_physics_port",
-]
+__all__ = ["DEFAULT_PHYSICS_PORT", "MAGIC", "VERSION", "HELLO", "WHEELS", "SENSE", "SENSE_POSE_VALID",
+           "SENSE_ALIVE", "SENSE_LINK_CUT", "SENSE_EPISODE_OVER", "SENSE_RADIO", "RADIO", "encode_radio",
+           "WHEELS_RUNTIME_HEARD", "Wheels", "Sense", "encode_sense", "decode", "encode_hello",
+           "encode_wheels", "PhysicsPort", "check_physics_port"]
 
 #: where the bridge listens by default (loopback; ``swarm-sim --physics-port``)
 DEFAULT_PHYSICS_PORT = 14590

@@ -11,7 +11,7 @@ bridge) serves, with the standard library's HTTP server in threads of its own:
   answered robots, the last events) and the D_T/n history from entry ``K`` on, so a page
   polling every tick downloads each tick's figure once.
 
-:class:`LiveView` is a :class:`sim_bridge.sil.observe.TickObserver`: ``observe`` (called by the
+:class:`LiveView` is a :class:`sim_bridge.sil.views.observe.TickObserver`: ``observe`` (called by the
 bridge's loop) keeps a reference to the tick's frozen snapshot and appends one history entry;
 turning that into JSON happens in the serving thread of each request, so however slow (or
 many) the browsers, the bridge's pacing does not change.  The view is read-only: nothing a
@@ -33,7 +33,7 @@ from urllib.parse import parse_qs, urlsplit
 
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
-from sim_bridge.sil.observe import RobotEvent, TickSnapshot
+from sim_bridge.sil.views.observe import RobotEvent, TickSnapshot
 from sim_bridge.world.top_view import neighbour_links
 
 __all__ = ["LiveView", "parse_live_view_address", "LIVE_VIEW_HOST"]
@@ -83,7 +83,7 @@ class LiveView:
         self._ended: dict[str, Any] | None = None
         self._server: ThreadingHTTPServer | None = None
         self._thread: threading.Thread | None = None
-        self._page = resources.files("sim_bridge.sil").joinpath("live_view.html").read_bytes()
+        self._page = resources.files("sim_bridge.sil.views").joinpath("live_view.html").read_bytes()
 
     # ---- lifetime ------------------------------------------------------------------------------
     def start(self) -> "LiveView":

@@ -1,14 +1,17 @@
-"""The seeing options of ``swarm-sim`` and ``swarm-sil``: ``--live-view``, ``--mcap``, ``--animation``.
+"""The views of a bridge run, with every firmware side: what they watch and how the commands take them.
 
-One home for how the commands take them, so both read alike:
+The bridge hands each tick's snapshot to its observers (:mod:`.observe`): the live top view
+(:mod:`.live_view`, ``--live-view``), the MCAP recording (:mod:`.mcap_log`, ``--mcap``) and the
+ground-station feeds (:mod:`.ground_station`, ``--gcs``).  Here, one home for the options, so
+``swarm-sim`` and ``swarm-sil`` read alike:
 
-* :func:`add_view_options` adds them to a parser (``--animation`` only where the command
-  has the whole trajectory at the end: ``swarm-sil``);
+* :func:`add_view_options` adds ``--live-view``, ``--mcap`` and (where the command has the
+  whole trajectory at the end: ``swarm-sil``) ``--animation`` to a parser;
 * :func:`check_view_options` refuses, before anything starts, a malformed or busy
   ``--live-view`` address, an ``--mcap`` the machine cannot write (no ``mcap`` package, no
   folder), an ``--animation`` of an unknown kind (one-line :class:`ConfigError`);
-* :func:`attach_views` (``swarm-sim``, in the bridge process) starts the live view and the
-  recorder as the bridge's observers;
+* :func:`attach_views` (``swarm-sim``, in the bridge process) starts the live view, the
+  recorder and the feeds as the bridge's observers;
 * :func:`bridge_view_argv` is what ``swarm-sil`` hands its bridge process;
 * :func:`write_run_animation` turns a bridge summary's trajectory into the animation.
 """
@@ -17,13 +20,14 @@ from __future__ import annotations
 
 import argparse
 import socket
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from runtime.errors import ConfigError
 
 if TYPE_CHECKING:  # kept light: the command lines build their parsers from this module
-    from sim_bridge.sil.observe import BridgeObservers
+    from sim_bridge.sil.views.observe import BridgeObservers
 
 __all__ = ["add_view_options", "attach_views", "bridge_view_argv", "check_view_options", "write_run_animation"]
 
@@ -47,7 +51,7 @@ def check_view_options(*, live_view: str | None, mcap: Path | None, animation: P
     ``pick_port``: a port 0 becomes a free port chosen now (``swarm-sil`` must tell its
     bridge process, and the user, one port).
     """
-    from sim_bridge.sil.live_view import parse_live_view_address
+    from sim_bridge.sil.views.live_view import parse_live_view_address
 
     address = None
     if live_view is not None:
@@ -57,7 +61,7 @@ def check_view_options(*, live_view: str | None, mcap: Path | None, animation: P
             port = free
         address = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
     if mcap is not None:
-        from sim_bridge.sil.mcap_log import check_mcap_available
+        from sim_bridge.sil.views.mcap_log import check_mcap_available
 
         check_mcap_available(mcap)
     if animation is not None:
@@ -81,13 +85,13 @@ def _probe_tcp_port(host: str, port: int) -> int:
 
 
 def attach_views(observers: "BridgeObservers", *, run: dict[str, Any], live_view: str | None,
-                 mcap: Path | None) -> str | None:
-    """Start the live view and the MCAP recorder as ``observers``; returns the live view's URL (or None).
+                 mcap: Path | None, gcs: Sequence[str] = (), origin: Any = None) -> str | None:
+    """Start the live view, the MCAP recorder and the ground-station feeds as ``observers``; returns the URL.
 
-    ``run``: the bridge's settings (``BridgeConfig.describe``).  On a failure whatever started
-    is closed again.
+    ``run``: the bridge's settings (``BridgeConfig.describe``); the URL is the live view's (or
+    None).  On a failure whatever started is closed again.
     """
-    from sim_bridge.sil.live_view import LiveView, parse_live_view_address
+    from sim_bridge.sil.views.live_view import LiveView, parse_live_view_address
 
     url = None
     try:
@@ -96,9 +100,14 @@ def attach_views(observers: "BridgeObservers", *, run: dict[str, Any], live_view
             heading = {k: run.get(k) for k in ("task", "n_robots", "mode", "faults")}
             url = observers.add(LiveView(host, port, run=heading).start()).url
         if mcap is not None:
-            from sim_bridge.sil.mcap_log import McapRecorder
+            from sim_bridge.sil.views.mcap_log import McapRecorder
 
             observers.add(McapRecorder(mcap, run=run).start())
+        if gcs:
+            from sim_bridge.sil.views.ground_station import GroundStationFeed
+
+            for address in gcs:
+                observers.add(GroundStationFeed(address, int(run["n_robots"]), origin, observers.contract))
     except BaseException:
         observers.close()
         raise

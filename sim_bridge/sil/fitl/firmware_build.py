@@ -46,7 +46,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: the firmware's source tree
-FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware"
+FIRMWARE_DIR = Path(__file__).resolve().parents[3] / "firmware"
 #: the library: what goes on every robot (core, transports, SHA-256)
 LIBRARY_SOURCES = ("src/fw_core.c", "src/fw_mavlink.c", "src/fw_can.c", "src/sha256.c")
 #: the Linux stand-in robot: the library plus a HAL on sockets and the bridge's physics port

@@ -2,7 +2,7 @@
 
 The bridge calls :meth:`BridgeObservers.publish` once per tick (and once at tick 0, after
 every robot joined) with what it already holds: the twin's :class:`~sim_bridge.world.env.TickSensing`,
-the firmware emulators, the tick's wheel commands and the D_T of the step.  Without an
+every robot's firmware side, the tick's wheel commands and the D_T of the step.  Without an
 observer that call returns at once.  With observers it builds one frozen :class:`TickSnapshot`
 (references to the tick's read-only arrays, a tuple of commands, the per-robot events of the
 tick) and hands it to each observer's ``observe``: an observer must return at once (the live
@@ -11,7 +11,7 @@ and writing happen in the observer's own thread, so a slow browser or disk never
 bridge's pacing.
 
 Per-robot events (:class:`RobotEvent`) are what changed in a robot's firmware side since the
-previous tick, read from the emulators' public state (:class:`EventTracker`): a robot joined
+previous tick, read from its public state (:class:`EventTracker`): a robot joined
 (first heard, or heard again), went silent (lockstep: no answer within the answer timeout), was
 stopped by the firmware watchdog (real time: no WheelCommand within the timeout) or drove again,
 its runtime sent a failsafe stop (a command with action -1), the fault model failed it, its link
@@ -118,14 +118,14 @@ class _RobotState:
 
 
 class EventTracker:
-    """Per-robot events: what changed in each firmware emulator's public state since the last tick."""
+    """Per-robot events: what changed in each robot's firmware side (its public state) since the last tick."""
 
     def __init__(self, n_robots: int) -> None:
         self._state = [_RobotState() for _ in range(n_robots)]
 
     def update(self, tick: int, firmware: Sequence[Any], alive: np.ndarray, link_up: np.ndarray,
                commands: Sequence[WheelCommand | None]) -> tuple[RobotEvent, ...]:
-        """The events of ``tick``; ``firmware``: the emulators (``heard``, ``timeouts``, ``status``, ``instances``)."""
+        """The events of ``tick``; ``firmware``: each robot's :class:`~sim_bridge.sil.bridge.RobotSide`."""
         events: list[RobotEvent] = []
         for k, r in enumerate(firmware):
             s = self._state[k]
@@ -148,7 +148,7 @@ class EventTracker:
                 emit("failed", "failed by the fault model")
             elif bool(alive[k]) and s.link_up and not bool(link_up[k]):
                 emit("link_cut", "firmware link cut")
-            duplicates = r.instances.duplicates
+            duplicates = r.duplicates
             if duplicates > 0 and s.duplicates == 0:
                 emit("duplicate_id", "two runtimes speak for this robot id")
             cmd = commands[k] if k < len(commands) else None

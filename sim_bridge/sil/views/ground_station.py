@@ -20,7 +20,7 @@ there by default) or ``mavlink:tcpin:0.0.0.0:5760`` (a ground station connects, 
 ArduPilot SITL).  The feed only talks: what a ground station sends is read and dropped, never
 acted on (the robots are driven by their runtimes), so it is not signed.
 
-A :class:`GroundStationFeed` is a bridge observer (:class:`sim_bridge.sil.observe.TickObserver`):
+A :class:`GroundStationFeed` is a bridge observer (:class:`sim_bridge.sil.views.observe.TickObserver`):
 :meth:`observe` keeps the latest tick's snapshot and returns at once; a thread of its own sends,
 so a slow network never holds the bridge.
 """
