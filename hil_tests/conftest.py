@@ -103,7 +103,7 @@ def c_firmware_rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
     Signed (a swarm key of the session), obeying the test commands; their processes carry a tag
     of their own, so the per-test leak check does not count them.
     """
-    from sim_bridge.sil.fitl.c_firmware import StandinSwarm
+    from sim_bridge.sil.fitl.standin import StandinSwarm
     from sim_bridge.sil.fitl.firmware_build import compiler
     from tests.support.keys import write_key_file
 

@@ -205,15 +205,18 @@ class SilRun:
     ``__enter__`` runs :func:`preflight` and starts everything; ``__exit__`` (and
     :meth:`stop`) stops and reaps every child, whatever happened.  Not thread-safe: use a
     run from the thread that made it (the kernel's parent-death signal is per thread).
+    ``firmware``: the firmware choice (default: ``config.firmware``'s); ``env``: the
+    children's environment (default: this process's).
     """
 
-    def __init__(self, config: SilConfig, contract: Contract = CONTRACT_V1) -> None:
-        self.firmware = firmware_choice(config.firmware)
+    def __init__(self, config: SilConfig, contract: Contract = CONTRACT_V1, *,
+                 firmware: EmulatedFirmware | CFirmware | None = None, env: dict[str, str] | None = None) -> None:
+        self.firmware = firmware if firmware is not None else firmware_choice(config.firmware)
         self.config = self.firmware.prepare(config)
         self.contract = contract
         self.run_id = uuid.uuid4().hex[:12]
         self._checked: _Checked | None = None
-        self._children = ChildProcesses(self.run_id)
+        self._children = ChildProcesses(self.run_id, env)
         self._bridge: Child | None = None
         self._runtimes: dict[int, Child] = {}
         self._restarts: dict[int, int] = {}
@@ -244,7 +247,8 @@ class SilRun:
         """Ask :meth:`wait` to stop the run early (signal-safe)."""
         self._interrupted.set()
 
-    def start(self) -> None:
+    def start(self, runtimes: bool = True) -> None:
+        """Preflight, then the bridge, the firmware processes and (``runtimes``) one runtime per robot."""
         if self._checked is not None:
             raise SilError("this SIL run was already started")
         self._checked = preflight(self.config, self.contract)
@@ -261,7 +265,7 @@ class SilRun:
             self._start_bridge()
             self._wait_ready()
             self.firmware.start(self._children.spawn, self.config, self._checked.plan, self.work_dir)
-            for robot_id in range(1, cfg.n_robots + 1):
+            for robot_id in range(1, cfg.n_robots + 1 if runtimes else 1):
                 if self._interrupted.is_set():
                     raise KeyboardInterrupt
                 self.start_runtime(robot_id)
