@@ -65,3 +65,23 @@ def test_a_rule_policy_runs_in_every_runtime_process_without_torch(used, tmp_pat
     assert all(r.ticks > 10 for r in report.robots)
     out = (logs / "robot1.out").read_text()
     assert "Traceback" not in out and "ImportError" not in out
+
+
+def test_lockstep_sil_with_the_rule_fallback_equals_the_in_process_run_while_the_rule_drives(forward_model, used, tmp_path):
+    # the same short radio: robots that drive apart stop hearing each other, and the rule drives them back
+    profile = tmp_path / "short_radio.toml"
+    profile.write_text("message_range_m = 0.25\n")
+    n, steps, logs = 4, 30, tmp_path / "logs"
+    report = run_sil(SilConfig(task="dispersion", n_robots=n, steps=steps, seed=3, lockstep=True, model=forward_model,
+                               port_base=_ports(used, n), faults=str(profile), stop_when_settled=True,
+                               work_dir=logs, keep_logs=True, guard="fallback"))
+    ref = run_test(OnnxPolicy(forward_model), EvalConfig(task="dispersion", seed=3, faults=str(profile), max_steps=steps,
+                                                        guard=GuardConfig(fallback=True)), n, 0, record=True)
+    assert report.ok, report.crashed
+    assert sum(ref.fallback_ticks) > 0, "the rule never drove: this run proves nothing"
+    s = report.summary
+    assert s["actions"] == ref.actions
+    np.testing.assert_array_equal(np.asarray(s["trajectory"]), np.asarray(ref.trajectory))
+    per_robot = [[line for line in read_jsonl(logs / f"robot{k}.jsonl") if line.get("event") == "tick"][-1]["stats"]
+                 ["guard_fallback"] for k in range(1, n + 1)]
+    assert per_robot == ref.fallback_ticks == [r.fallback_ticks for r in report.robots]

@@ -113,9 +113,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="a MAVLink firmware link's WheelCommand velocity frame: body_ned (default; ArduPilot Rover and "
                         "PX4 both accept it), body_frd or local_ned (docs/protocol_mavlink.md, section 5.3)")
     p.add_argument("--max-ticks", type=int, metavar="K", help="stop (sending stop) after K policy steps")
-    p.add_argument("--guard", default="on", metavar="on|off",
+    p.add_argument("--guard", default="on", metavar="on|off|fallback",
                    help="safety guard: stop when no neighbour is heard within 1.5 m for 3 ticks or an obstacle "
-                        "is closer than 2 cm ahead (default on; see docs/protocol.md)")
+                        "is closer than 2 cm ahead (default on); fallback: the task's rule drives instead of a stop "
+                        "while that holds (see docs/protocol.md)")
     return p
 
 

@@ -26,6 +26,19 @@ on robots (``swarm-runtime --guard off`` to switch it off) and off by default in
 ``swarm-eval`` (``--guard on``), because the goals of a learned policy are measured on
 the policy alone first.  Counts of each override are kept in :attr:`SafetyGuard.counts`
 and in the runtime's stats and tick log.
+
+**Rule fallback** (``--guard fallback``, :attr:`GuardConfig.fallback`): while a condition
+holds the task's rule (``rule:<task>``, :mod:`runtime.rules`, reading the same window)
+acts instead of a stop, and the policy has the wheels back on the first tick it clears:
+
+* *isolated* holds from the ``isolation_ticks``-th tick without a fresh neighbour within
+  ``isolation_distance_m`` until the tick one is heard again, whatever the policy chose
+  (a policy that holds still 1.8 m from everyone is as lost as one that drives on; the
+  rule steers back toward a neighbour it still hears, and stops when it hears nobody);
+* *obstacle* holds on a tick the policy's action translates toward a close obstacle.
+
+The rule acted on a robot for :attr:`SafetyGuard.fallback_ticks` ticks (per robot); the
+runtime's stats count ``guard_fallback``, the evaluation ``fallback_ticks``.
 """
 
 from __future__ import annotations
@@ -33,6 +46,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +58,7 @@ __all__ = [
     "SafetyGuard",
     "GUARD_CHOICES",
     "parse_guard",
+    "guard_name",
     "REASON_NONE",
     "REASON_ISOLATED",
     "REASON_OBSTACLE",
@@ -57,7 +72,7 @@ REASON_OBSTACLE = 2
 REASON_NAMES = ("none", "isolated", "obstacle")
 
 #: the values of ``--guard`` (one home for the CLIs that take it)
-GUARD_CHOICES = ("on", "off")
+GUARD_CHOICES = ("on", "off", "fallback")
 
 #: a sensor counts as "front" (or "rear") when its ray is within this angle of the heading (tail)
 _CONE_RAD = math.radians(60.0)
@@ -74,11 +89,13 @@ class GuardConfig:
     stopped robot half a metre inside it.
     ``obstacle_distance_m``: a forward (backward) action is refused while a front (rear)
     sensor reads an obstacle closer than this to the body surface.
+    ``fallback``: while a condition holds the task's rule acts instead of a stop (module docstring).
     """
 
     isolation_ticks: int = 3
     isolation_distance_m: float = 1.5
     obstacle_distance_m: float = 0.02
+    fallback: bool = False
 
     def __post_init__(self) -> None:
         if isinstance(self.isolation_ticks, bool) or not isinstance(self.isolation_ticks, int) or self.isolation_ticks < 1:
@@ -87,15 +104,26 @@ class GuardConfig:
             raise ConfigError(f"guard isolation_distance_m must be a finite number > 0; got {self.isolation_distance_m!r}")
         if not (isinstance(self.obstacle_distance_m, (int, float)) and 0.0 <= self.obstacle_distance_m < math.inf):
             raise ConfigError(f"guard obstacle_distance_m must be a finite number >= 0; got {self.obstacle_distance_m!r}")
+        if not isinstance(self.fallback, bool):
+            raise ConfigError(f"guard fallback must be true or false; got {self.fallback!r}")
 
 
 def parse_guard(value: str) -> GuardConfig | None:
-    """``--guard on|off`` -> the default :class:`GuardConfig` or None."""
+    """``--guard on|off|fallback`` -> the default :class:`GuardConfig`, None, or the fallback's."""
     if value == "on":
         return GuardConfig()
+    if value == "fallback":
+        return GuardConfig(fallback=True)
     if value == "off":
         return None
     raise UnknownNameError(f"--guard must be one of {', '.join(GUARD_CHOICES)}; got {value!r}")
+
+
+def guard_name(config: GuardConfig | None) -> str:
+    """The ``--guard`` value of a config: off, on or fallback (a non-default config is still "on")."""
+    if config is None:
+        return "off"
+    return "fallback" if config.fallback else "on"
 
 
 @functools.lru_cache(maxsize=16)
@@ -122,13 +150,28 @@ def translation_blocked(
 
 
 class SafetyGuard:
-    """One counter per robot and the two override rules (see the module docstring)."""
+    """One counter per robot and the two override rules (see the module docstring).
 
-    def __init__(self, n_robots: int, config: GuardConfig = GuardConfig(), contract: Contract = CONTRACT_V1) -> None:
+    ``task``: whose rule acts with ``config.fallback`` (required then; ``rule`` instead gives
+    the rule policy itself, anything with ``act_batch(windows)``).
+    """
+
+    def __init__(self, n_robots: int, config: GuardConfig = GuardConfig(), contract: Contract = CONTRACT_V1, *,
+                 task: str | None = None, rule: Any = None) -> None:
         self.config = config
         self.contract = contract
         self._alone_ticks = np.zeros(n_robots, dtype=np.int64)
         self.counts = {name: 0 for name in REASON_NAMES[1:]}
+        self.fallback_ticks = np.zeros(n_robots, dtype=np.int64)
+        self.rule = None
+        if config.fallback:
+            if rule is None:
+                from runtime.rules import RULE_PREFIX, load_rule, rule_names  # rules import this module
+
+                if not task:
+                    raise ConfigError(f"--guard fallback needs the policy's task for its rule ({', '.join(rule_names())})")
+                rule = load_rule(f"{RULE_PREFIX}{task}", contract)
+            self.rule = rule
         if config.isolation_distance_m > contract.distance_scale_m:
             raise ConfigError(
                 f"guard isolation_distance_m {config.isolation_distance_m} m exceeds the contract's distance_scale_m "
@@ -144,18 +187,25 @@ class SafetyGuard:
     def n_robots(self) -> int:
         return self._alone_ticks.shape[0]
 
+    @property
+    def fallback(self) -> bool:
+        return self.rule is not None
+
     def reset(self, rows: np.ndarray | None = None) -> None:
-        """Forget the isolation counters (all robots, or ``rows``)."""
+        """Forget the isolation counters (all robots, or ``rows``); :attr:`fallback_ticks` keep counting."""
         if rows is None:
             self._alone_ticks[:] = 0
         else:
             self._alone_ticks[rows] = 0
 
-    def filter(self, step_features: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def filter(self, step_features: np.ndarray, actions: np.ndarray, windows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(actions [n], reasons [n]) for the newest step blocks ``[n, F]`` and the policy's ``actions`` [n].
 
         Call it once per tick per robot, with the block the action was chosen on: it advances
-        the isolation counters.  ``reasons`` holds ``REASON_*`` codes (0 = not overridden).
+        the isolation counters.  ``reasons`` holds ``REASON_*`` codes (0 = not overridden; with
+        the fallback: the rule did not act).  ``windows`` [n, K, F]: the windows the policy read,
+        for the fallback's rule (which reads only their newest block: without them it reads
+        ``step_features``).
         """
         step = np.asarray(step_features, dtype=np.float32)
         acts = np.asarray(actions, dtype=np.int64)
@@ -169,6 +219,8 @@ class SafetyGuard:
         self._alone_ticks = np.where(in_touch, 0, self._alone_ticks + 1)
         isolated = self._alone_ticks >= self.config.isolation_ticks
         blocked = translation_blocked(step[:, self._own], acts, self.config.obstacle_distance_m, self.contract)
+        if self.rule is not None:
+            return self._fall_back(self.rule, step, acts, isolated, blocked, windows)
         moving = acts != Action.STOP
         reasons = np.where(isolated & moving, REASON_ISOLATED, np.where(blocked, REASON_OBSTACLE, REASON_NONE))
         overridden = reasons != REASON_NONE
@@ -176,3 +228,20 @@ class SafetyGuard:
             self.counts["isolated"] += int((reasons == REASON_ISOLATED).sum())
             self.counts["obstacle"] += int((reasons == REASON_OBSTACLE).sum())
         return np.where(overridden, Action.STOP, acts).astype(np.int64), reasons
+
+    def _fall_back(self, rule: Any, step: np.ndarray, acts: np.ndarray, isolated: np.ndarray, blocked: np.ndarray,
+                   windows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The rule's action where a condition holds, the policy's elsewhere."""
+        reasons = np.where(isolated, REASON_ISOLATED, np.where(blocked, REASON_OBSTACLE, REASON_NONE))
+        acting = reasons != REASON_NONE
+        if not acting.any():
+            return acts, reasons
+        if windows is None:  # the rule reads only the newest block
+            windows = np.broadcast_to(step[:, None, :], (step.shape[0], *self.contract.window_shape))
+        rows = np.nonzero(acting)[0]
+        out = acts.copy()
+        out[rows] = np.asarray(rule.act_batch(np.asarray(windows, dtype=np.float32)[rows]), dtype=np.int64)
+        self.fallback_ticks[rows] += 1
+        self.counts["isolated"] += int((reasons == REASON_ISOLATED).sum())
+        self.counts["obstacle"] += int((reasons == REASON_OBSTACLE).sum())
+        return out, reasons

@@ -15,7 +15,8 @@ Who does what:
   :class:`~runtime.triggers.LockstepTrigger` (round marker, timeout).
 * :class:`~runtime.neighbours.NeighbourTable`: the newest state of each neighbour and its age.
 * :func:`runtime.contract.build_robot_step`: the features, and which neighbours they use.
-* :class:`runtime.guard.SafetyGuard`: may turn the policy's action into stop.
+* :class:`runtime.guard.SafetyGuard`: may turn the policy's action into stop (or, with its
+  fallback, into the task's rule's action while the guard's condition holds).
 
 One tick in real time, SensorFrame bytes to WheelCommand bytes:
 
@@ -167,6 +168,7 @@ class RuntimeStats:
     receive_errors: int = 0
     guard_isolated: int = 0  # policy actions the safety guard turned into stop: no fresh neighbour
     guard_obstacle: int = 0  # ... a translation toward an obstacle closer than its distance
+    guard_fallback: int = 0  # --guard fallback: ticks the task's rule drove instead of the policy
     latency_ms_max: float = 0.0
     latency_ms_sum: float = 0.0
 
@@ -311,7 +313,8 @@ class RobotRuntime:
         self.stats = RuntimeStats()
         self.log = logging.getLogger(f"runtime.robot{config.robot_id}")
         self._window = ObservationWindow(1, self.contract)
-        self._guard = SafetyGuard(1, config.guard, self.contract) if config.guard is not None else None
+        self._guard = (SafetyGuard(1, config.guard, self.contract, task=getattr(policy, "task", None) or None)
+                       if config.guard is not None else None)
         self._prev_action = Action.STOP
         self._latest: FrameArrival | None = None
         self._last_command: WheelCommand | None = None
@@ -519,15 +522,16 @@ class RobotRuntime:
         nb_poses = np.array([s.pose for s in states], dtype=np.float64).reshape(len(states), 3)
         step = build_robot_step(readings[0], frame.pose, nb_poses, readings[1:], ages, self._prev_action, c)
         features = step.features[None]
-        policy_action = int(self.policy.act(self._window.push(features)[0]))
+        window = self._window.push(features)
+        policy_action = int(self.policy.act(window[0]))
         if not 0 <= policy_action < c.n_actions:
             raise ConfigError(f"policy returned action {policy_action}; the contract has {c.n_actions} actions")
         action, reason = policy_action, REASON_NONE
         if self._guard is not None:
-            guarded, reasons = self._guard.filter(features, np.array([policy_action], dtype=np.int64))
+            guarded, reasons = self._guard.filter(features, np.array([policy_action], dtype=np.int64), window)
             action, reason = int(guarded[0]), int(reasons[0])
             if reason != REASON_NONE:
-                _count_guard(self.stats, self.log, reason, policy_action)
+                _count_guard(self.stats, self.log, reason, policy_action, action, fallback=self._guard.fallback)
         v, w = c.action_table[action]
         cmd = WheelCommand(self.config.robot_id, frame.seq, v, w, action)
         self._send(self.firmware_link, cmd)
@@ -641,9 +645,16 @@ def _tick_inputs(frame: SensorFrame, states: list[NeighbourState], ages_s: np.nd
     }
 
 
-def _count_guard(stats: RuntimeStats, log: logging.Logger, reason: int, policy_action: int) -> None:
-    """Count a guard override; warn on the first and every 100th."""
+def _count_guard(stats: RuntimeStats, log: logging.Logger, reason: int, policy_action: int, action: int, *,
+                 fallback: bool = False) -> None:
+    """Count a guard override (or a tick the fallback's rule drove); warn on the first and every 100th."""
     name = REASON_NAMES[reason]
+    if fallback:
+        stats.guard_fallback += 1
+        if stats.guard_fallback == 1 or stats.guard_fallback % 100 == 0:
+            log.warning("safety guard: %s, the task's rule drives (action %d instead of %d; %d fallback ticks so far)",
+                        name, action, policy_action, stats.guard_fallback)
+        return
     total = stats.guard_isolated + stats.guard_obstacle
     if name == "isolated":
         stats.guard_isolated += 1

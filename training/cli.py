@@ -202,11 +202,12 @@ examples:
   swarm-eval --model rule:aggregation --seeds 1-5                  # a rule baseline on its own
   swarm-eval --model models/chain.pt --guard both --json chain.json --figure chain.png
 
-columns: faults = fault profile; guard = safety guard off/on; n = robots; tests = tests of the cell
+columns: faults = fault profile; guard = safety guard off/on/fallback; n = robots; tests = tests of the cell
 (every seed); init = mean D_T/n at the start; mean/median/worst = final D_T/n over every seed's tests;
 sd = sd of the per-seed means; settled = share of tests that settled before the step limit;
 coll = collision onsets (all seeds); worse = tests that ended above their start; run = runaway robots
-(ended > 2 m from every other robot); rule ... = the same figures of the task's rule policy;
+(ended > 2 m from every other robot); fb/rob = ticks per robot and test the fallback's rule drove;
+rule ... = the same figures of the task's rule policy;
 paper = the thesis' final D_T/n and collisions (Tables 6.6-6.9); <=paper, <=rule = mean at or below it.
 """
 
@@ -237,8 +238,10 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default=None, help="run seeds, e.g. 1-5 or 0,3,7 (default 0)")
     parser.add_argument("--seed", type=int, default=None, help="one run seed (same as --seeds S)")
     parser.add_argument("--faults", default="none", help="fault profiles, comma-separated: none, mild, harsh or TOML files")
-    parser.add_argument("--guard", default="off", choices=("off", "on", "both"),
-                        help="the runtime's safety guard between policy and wheels (default off: the policy alone)")
+    parser.add_argument("--guard", default="off",
+                        help="the runtime's safety guard between policy and wheels: off (default: the policy alone), on, "
+                             "fallback (the task's rule acts instead of a stop while the guard's condition holds), "
+                             "both (off,on), all (off,on,fallback) or a comma list, each its own cells")
     parser.add_argument("--baseline", default="rule", help="rule (the task's rule policy, default), none, or a rule: name")
     parser.add_argument("--max-steps", type=int, default=None, help="step limit per test (default max(1000, 60 n))")
     parser.add_argument("--jobs", type=int, default=1, help="processes to spread the tests over (default 1)")
@@ -246,6 +249,10 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--animation", type=Path, default=None, metavar="FILE.gif|mp4",
                         help="write the table's first test (the policy, first fault profile, guard, seed and size, "
                              "test 1) as an animation: GIF, or MP4 with ffmpeg")
+    parser.add_argument("--tail", type=Path, default=None, metavar="DIR",
+                        help="also find the tail: classify every test's stuck or lost robots (training.tail), print the "
+                             "failure classes and write DIR/<task>.tail.json and the worst tests of each cell in full")
+    parser.add_argument("--tail-worst", type=int, default=3, metavar="K", help="with --tail: tests per cell written in full (default 3)")
     args = parser.parse_args(argv)
     setup_logging(args, default=logging.WARNING)
     try:
@@ -254,7 +261,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         from runtime.rules import is_rule_spec, load_rule, rule_names
         from training.evaluate import (
             EvalConfig, GridConfig, evaluate, evaluate_grid, format_grid_table, grid_figure, load_policy,
-            parse_robot_range, summarise_cells, write_grid_json,
+            parse_guards, parse_robot_range, summarise_cells, write_grid_json,
         )
 
         if args.seed is not None and args.seeds is not None:
@@ -294,10 +301,20 @@ def eval_main(argv: list[str] | None = None) -> int:
             task=task, seeds=seeds, faults=faults,
             robots=parse_robot_range(args.robots) if args.robots else None,
             tests=args.tests, max_steps=args.max_steps,
-            guards={"off": (False,), "on": (True,), "both": (False, True)}[args.guard],
+            guards=parse_guards(args.guard),
         )
         started = time.monotonic()
-        results = evaluate_grid(specs, grid, jobs=args.jobs, progress=not args.quiet)
+        if args.tail is None:
+            results = evaluate_grid(specs, grid, jobs=args.jobs, progress=not args.quiet)
+        else:
+            from training.tail import class_table, run_tail, worst_units, write_tail_json, write_worst
+
+            if args.tail_worst < 0:
+                return fail(prog, f"--tail-worst must be >= 0; got {args.tail_worst}")
+            results, tail = run_tail(specs, grid, jobs=args.jobs, progress=not args.quiet)
+            tail_table = class_table(results, tail)
+            worst = write_worst(specs, grid, worst_units(results, args.tail_worst), args.tail / "worst")
+            write_tail_json(args.tail / f"{task}.tail.json", task, grid, models, tail_table, tail, worst)
         wall_s = time.monotonic() - started
         cells = summarise_cells(task, results)
         if args.figures is not None:
@@ -312,6 +329,11 @@ def eval_main(argv: list[str] | None = None) -> int:
         return fail(prog, str(exc))
     print(format_grid_table(task, cells, baseline="rule" if "rule" in specs else None))
     print(f"{len(results)} tests in {wall_s:.0f} s ({args.jobs} job{'s' if args.jobs > 1 else ''})")
+    if args.tail is not None:
+        from training.tail import format_tail_table
+
+        print(format_tail_table(task, tail_table, specs))
+        print(f"wrote {args.tail / f'{task}.tail.json'} and {len(worst)} worst tests under {args.tail / 'worst'}")
     if args.json is not None:
         write_grid_json(args.json, grid, models, cells, results, wall_s=wall_s)
         print(f"wrote {args.json}")

@@ -14,14 +14,16 @@ never ends an episode on a collision (training does).
 The policy is anything with ``act_batch(windows [B, 4, 33]) -> [B]`` (an ONNX model, a
 rule of :mod:`runtime.rules`; no torch needed) or ``q_values(windows) -> [B, 5]`` (a torch
 ``.pt``, greedy).  With ``EvalConfig.guard`` the runtime's :class:`runtime.guard.SafetyGuard`
-sits between policy and wheels, as on a robot.
+sits between policy and wheels, as on a robot; with its ``fallback`` the task's rule acts
+while the guard's condition holds (``fallback_ticks``: robot ticks the rule drove).
 
 Beyond the thesis' figures each test records *runaway robots* (a live robot that ended
 farther than 2 m, the contract's distance scale, from every other robot; one that started
 that isolated counts only if its nearest robot ended more than 1 m farther away; a robot
 the fault model failed never counts) and whether it
 ended *worse* than it started.  :func:`evaluate_grid` runs a policy (and the rule baseline)
-over run seeds x fault profiles x guard off/on x sizes, in parallel processes if asked, and
+over run seeds x fault profiles x guard settings (off ``False``, on ``True``, ``"fallback"``) x sizes,
+in parallel processes if asked, and
 :func:`summarise_cells` reduces it to one :class:`Cell` per (policy, faults, guard, n): mean,
 median, worst, sd over seeds, settled fraction, collisions, worse tests, runaways.
 """
@@ -33,20 +35,20 @@ import logging
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
 from runtime.cli_args import parse_int_list
 from runtime.errors import ConfigError
 from runtime.files import atomic_write_text
-from runtime.guard import GuardConfig, SafetyGuard
+from runtime.guard import GuardConfig, SafetyGuard, guard_name
 from sim_bridge.world.env import SwarmEnv, evaluation_seed
 from sim_bridge.world.faults import load_fault_profile
 from sim_bridge.world.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, EpisodeMonitor, evaluation_env_config
 from sim_bridge.world.tasks import get_task
 
-__all__ = ["EvalConfig", "EvalRow", "TestResult", "evaluate", "paper_rows", "format_table", "QPolicy", "PAPER_RESULTS"]
+__all__ = ["EvalConfig", "EvalRow", "TestResult", "TickObserver", "evaluate", "paper_rows", "format_table", "QPolicy", "PAPER_RESULTS"]
 
 log = logging.getLogger(__name__)
 
@@ -141,8 +143,9 @@ class TestResult:
     guard_stops: int = 0  # actions the guard turned into stop (0 without a guard)
     run_seed: int = 0  # the --seed this test belongs to
     faults: str = "none"
-    guarded: bool = False
+    guarded: bool | str = False  # the guard setting: False (off), True (on) or "fallback"
     policy: str = "policy"  # which policy of a comparison ran it ("policy", "rule", ...)
+    fallback_ticks: list[int] = field(default_factory=list)  # per robot: ticks the rule drove (guard "fallback" only)
 
     @property
     def worse(self) -> bool:
@@ -173,12 +176,26 @@ def paper_rows(task: str) -> dict[int, dict[str, float]]:
     }
 
 
-def run_test(policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: int, *, record: bool = False) -> TestResult:
+class TickObserver(Protocol):
+    """What :func:`run_test` shows an observer (the tail tool's recorder): every window and action."""
+
+    def start(self, env: SwarmEnv, obs: np.ndarray, info: dict) -> None: ...
+
+    def tick(self, t: int, obs: np.ndarray, chosen: np.ndarray, executed: np.ndarray, info: dict) -> None:
+        """Tick ``t`` (1-based): ``obs`` the windows the actions were chosen on, ``chosen`` the
+        policy's actions, ``executed`` what reached the wheels (after a guard), ``info`` after the step."""
+        ...
+
+
+def run_test(
+    policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: int, *, record: bool = False,
+    observer: TickObserver | None = None,
+) -> TestResult:
     seed = evaluation_seed(config.seed, n, test)
     max_steps = config.steps_for(n)
     with SwarmEnv(evaluation_env_config(config.task, n, max_steps, config.faults)) as env:
         obs, info = env.reset(seed=seed)
-        guard = SafetyGuard(n, config.guard, env.contract) if config.guard is not None else None
+        guard = SafetyGuard(n, config.guard, env.contract, task=config.task) if config.guard is not None else None
         if (bind_env := getattr(policy, "bind_env", None)) is not None:  # a centralised expert reads the twin
             bind_env(env)
         initial = info["discrepancy_per_robot"]
@@ -188,12 +205,17 @@ def run_test(policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: i
         traj = [info["poses"].tolist()] if record else []
         actions_log: list[list[int]] = []
         guard_stops = 0
+        if observer is not None:
+            observer.start(env, obs, info)
         for t in range(1, max_steps + 1):
-            actions = greedy_actions(policy, obs)
+            chosen = actions = greedy_actions(policy, obs)
             if guard is not None:
-                actions, reasons = guard.filter(obs[:, -1], actions)
+                actions, reasons = guard.filter(obs[:, -1], actions, obs)
                 guard_stops += int(np.count_nonzero(reasons))
+            seen = obs
             obs, _, truncated, info = env.step(actions)
+            if observer is not None:
+                observer.tick(t, seen, chosen, actions, info)
             if record:
                 traj.append(info["poses"].tolist())
                 actions_log.append(actions.tolist())
@@ -205,7 +227,8 @@ def run_test(policy: QPolicy | ActionPolicy, config: EvalConfig, n: int, test: i
     return TestResult(
         n, test, seed, initial, final, monitor.collisions, steps_to_end, monitor.settled, actions_log, traj,
         runaway_robots=runaway, guard_stops=guard_stops, run_seed=config.seed, faults=str(config.faults),
-        guarded=config.guard is not None,
+        guarded=guard_setting(config.guard),
+        fallback_ticks=guard.fallback_ticks.tolist() if guard is not None and guard.fallback else [],
     )
 
 
@@ -349,14 +372,50 @@ class GridConfig:
     robots: tuple[int, ...] | None = None  # None: the paper's sizes
     tests: int | None = None  # None: the paper's tests per size (5 elsewhere)
     max_steps: int | None = None  # None: max(1000, 60 n)
-    guards: tuple[bool, ...] = (False,)
+    guards: tuple[bool | str, ...] = (False,)  # False: off, True: the guard, "fallback": guard + rule fallback
     tests_beyond_paper: int = 5
 
-    def eval_config(self, seed: int, faults: str, guard: bool) -> EvalConfig:
+    def eval_config(self, seed: int, faults: str, guard: bool | str) -> EvalConfig:
         return EvalConfig(
             task=self.task, robots=self.robots, tests=self.tests, seed=seed, faults=faults,
-            max_steps=self.max_steps, guard=GuardConfig() if guard else None, tests_beyond_paper=self.tests_beyond_paper,
+            max_steps=self.max_steps, guard=guard_config(guard), tests_beyond_paper=self.tests_beyond_paper,
         )
+
+
+#: ``swarm-eval --guard`` names -> grid guard settings (False, True, "fallback")
+GUARD_SETTINGS: dict[str, bool | str] = {"off": False, "on": True, "fallback": "fallback"}
+#: names that stand for several settings
+GUARD_GROUPS: dict[str, tuple[bool | str, ...]] = {"both": (False, True), "all": (False, True, "fallback")}
+
+
+def guard_config(setting: bool | str) -> GuardConfig | None:
+    """A grid guard setting -> the EvalConfig's guard."""
+    if setting == "fallback":
+        return GuardConfig(fallback=True)
+    return GuardConfig() if setting else None
+
+
+def guard_setting(config: GuardConfig | None) -> bool | str:
+    """An EvalConfig's guard -> its grid setting (what TestResult.guarded and Cell.guard hold)."""
+    return GUARD_SETTINGS[guard_name(config)]
+
+
+def setting_label(setting: bool | str) -> str:
+    return "fallback" if setting == "fallback" else ("on" if setting else "off")
+
+
+def parse_guards(text: str) -> tuple[bool | str, ...]:
+    """``--guard off``, ``on``, ``fallback``, ``both`` (off,on), ``all`` or a comma list -> grid settings."""
+    out: list[bool | str] = []
+    for name in (part.strip() for part in text.split(",")):
+        if name in GUARD_GROUPS:
+            out += GUARD_GROUPS[name]
+        elif name in GUARD_SETTINGS:
+            out.append(GUARD_SETTINGS[name])
+        else:
+            raise ConfigError(f"--guard must be {', '.join([*GUARD_SETTINGS, *GUARD_GROUPS])} or a comma list of "
+                              f"{', '.join(GUARD_SETTINGS)}; got {text!r}")
+    return tuple(dict.fromkeys(out))
 
 
 @dataclass
@@ -365,7 +424,7 @@ class Cell:
 
     policy: str
     faults: str
-    guard: bool
+    guard: bool | str  # False (off), True (on), "fallback"
     n: int
     seeds: int
     tests: int
@@ -382,9 +441,11 @@ class Cell:
     steps_to_end: float
     guard_stops: int
     paper: dict[str, float] | None
+    fallback_ticks: int = 0  # robot ticks the rule drove (guard "fallback" only)
+    fallback_ticks_per_robot: float = 0.0  # ... per robot and test
 
 
-_Unit = tuple[str, str, bool, int, int, int]  # policy label, faults, guard, seed, n, test
+_Unit = tuple[str, str, "bool | str", int, int, int]  # policy label, faults, guard setting, seed, n, test
 _WORKER: dict[str, Any] = {}
 
 
@@ -423,14 +484,29 @@ def _run_unit(unit: _Unit) -> TestResult:
     return result
 
 
+def worker_policy(label: str) -> Any:
+    """The policy ``label`` as loaded in this (worker) process by :func:`evaluate_grid`."""
+    return _WORKER["policies"][label]
+
+
+def worker_grid() -> GridConfig:
+    """The grid :func:`evaluate_grid` runs in this (worker) process."""
+    return _WORKER["grid"]
+
+
 def evaluate_grid(
-    specs: dict[str, str], grid: GridConfig, *, jobs: int = 1, progress: bool = False
-) -> list[TestResult]:
+    specs: dict[str, str], grid: GridConfig, *, jobs: int = 1, progress: bool = False,
+    unit_fn: Callable[[_Unit], Any] | None = None,
+) -> list[Any]:
     """Run every unit of ``grid`` for each policy in ``specs`` (label -> model path or rule name).
 
     ``jobs`` > 1 spreads the tests over that many processes (each loads every policy once);
-    the results are the same, in the same order, whatever ``jobs`` is.
+    the results are the same, in the same order, whatever ``jobs`` is.  ``unit_fn`` (a
+    module-level function of one unit ``(label, faults, guard, seed, n, test)``, run where the
+    policies were loaded: :func:`worker_policy`) replaces the plain test run; it returns
+    whatever the caller collects (the tail tool: a test and its failure records).
     """
+    unit_fn = unit_fn or _run_unit
     units = _grid_units(grid, list(specs))
     bar = None
     if progress:
@@ -442,7 +518,7 @@ def evaluate_grid(
         if jobs <= 1:
             _init_worker(specs, grid.task, grid)
             for unit in units:
-                results.append(_run_unit(unit))
+                results.append(unit_fn(unit))
                 if bar is not None:
                     bar.update(1)
         else:
@@ -451,7 +527,7 @@ def evaluate_grid(
 
             context = multiprocessing.get_context("fork")
             with ProcessPoolExecutor(jobs, mp_context=context, initializer=_init_worker, initargs=(specs, grid.task, grid)) as pool:
-                for result in pool.map(_run_unit, units, chunksize=1):
+                for result in pool.map(unit_fn, units, chunksize=1):
                     results.append(result)
                     if bar is not None:
                         bar.update(1)
@@ -464,7 +540,7 @@ def evaluate_grid(
 def summarise_cells(task: str, results: Sequence[TestResult]) -> list[Cell]:
     """One :class:`Cell` per (policy, faults, guard, n), in the order the results came."""
     paper = paper_rows(task)
-    groups: dict[tuple[str, str, bool, int], list[TestResult]] = {}
+    groups: dict[tuple[str, str, bool | str, int], list[TestResult]] = {}
     for r in results:
         groups.setdefault((r.policy, r.faults, r.guarded, r.n), []).append(r)
     cells = []
@@ -491,6 +567,8 @@ def summarise_cells(task: str, results: Sequence[TestResult]) -> list[Cell]:
                 steps_to_end=float(np.mean([r.steps_to_end for r in mine])),
                 guard_stops=int(sum(r.guard_stops for r in mine)),
                 paper=paper.get(n),
+                fallback_ticks=int(sum(sum(r.fallback_ticks) for r in mine)),
+                fallback_ticks_per_robot=float(np.mean([sum(r.fallback_ticks) / r.n for r in mine])),
             )
         )
     return cells
@@ -504,9 +582,11 @@ def format_grid_table(task: str, cells: Sequence[Cell], *, policy: str = "policy
     """The per-cell comparison: the policy, the rule baseline and the paper, side by side."""
     index = {(c.policy, c.faults, c.guard, c.n): c for c in cells}
     mine = [c for c in cells if c.policy == policy]
+    fallback = any(c.guard == "fallback" for c in mine)
+    gw = 8 if fallback else 5  # the guard column fits "fallback"
     head = (
-        f"{'faults':<6} {'guard':<5} {'n':>3} {'tests':>5} | {'init':>7} {'mean':>8} {'sd':>7} {'median':>7} {'worst':>8} "
-        f"{'settled':>7} {'coll':>5} {'worse':>5} {'run':>4} |"
+        f"{'faults':<6} {'guard':<{gw}} {'n':>3} {'tests':>5} | {'init':>7} {'mean':>8} {'sd':>7} {'median':>7} {'worst':>8} "
+        f"{'settled':>7} {'coll':>5} {'worse':>5} {'run':>4}" + (f" {'fb/rob':>6}" if fallback else "") + " |"
         + (f" {'rule':>7} {'coll':>5} {'run':>4} |" if baseline else "")
         + f" {'paper':>6} {'coll':>4} | {'<=paper':>7}" + (f" {'<=rule':>6}" if baseline else "")
     )
@@ -515,10 +595,10 @@ def format_grid_table(task: str, cells: Sequence[Cell], *, policy: str = "policy
     for c in mine:
         p = c.paper
         row = (
-            f"{c.faults:<6} {'on' if c.guard else 'off':<5} {c.n:>3d} {c.tests:>5d} | {_fmt(c.initial_discrepancy_per_robot):>7} "
+            f"{c.faults:<6} {setting_label(c.guard):<{gw}} {c.n:>3d} {c.tests:>5d} | {_fmt(c.initial_discrepancy_per_robot):>7} "
             f"{_fmt(c.final_discrepancy_per_robot):>8} {_fmt(c.sd_over_seeds):>7} {_fmt(c.median_final_discrepancy_per_robot):>7} "
             f"{_fmt(c.worst_final_discrepancy_per_robot):>8} {c.settled_fraction * 100:>6.0f}% {c.collisions:>5d} {c.worse_tests:>5d} "
-            f"{c.runaway_robots:>4d} |"
+            f"{c.runaway_robots:>4d}" + (f" {c.fallback_ticks_per_robot:>6.1f}" if fallback else "") + " |"
         )
         b = index.get((baseline, c.faults, c.guard, c.n)) if baseline else None
         if baseline:
@@ -539,14 +619,41 @@ def write_grid_json(
         "task": grid.task,
         "grid": asdict(grid),
         "models": models,
-        "definitions": DEFINITIONS,
+        "definitions": {**DEFINITIONS, **(FALLBACK_DEFINITIONS if any(c.guard == "fallback" for c in cells) else {})},
         "wall_s": wall_s,
-        "rows": [asdict(c) for c in cells if c.policy == "policy"],
-        "cells": [asdict(c) for c in cells],
-        "tests": [{k: v for k, v in asdict(r).items() if k not in ("actions", "trajectory")} for r in results],
+        "rows": [_cell_json(c) for c in cells if c.policy == "policy"],
+        "cells": [_cell_json(c) for c in cells],
+        "tests": [_test_json(r) for r in results],
     }
     atomic_write_text(path, json.dumps(payload, indent=2))
 
+
+_FALLBACK_KEYS = ("fallback_ticks", "fallback_ticks_per_robot")
+
+
+def _cell_json(c: Cell) -> dict[str, Any]:
+    """A cell as JSON; the fallback's counts only in fallback cells (the files without one keep their schema)."""
+    out = asdict(c)
+    if c.guard != "fallback":
+        for key in _FALLBACK_KEYS:
+            out.pop(key)
+    return out
+
+
+def _test_json(r: TestResult) -> dict[str, Any]:
+    out = {k: v for k, v in asdict(r).items() if k not in ("actions", "trajectory")}
+    if r.guarded != "fallback":
+        out.pop("fallback_ticks")
+    return out
+
+
+#: what the fallback's words mean (written into a JSON with fallback cells; the others keep DEFINITIONS as it was)
+FALLBACK_DEFINITIONS = {
+    "guard_fallback": "guard \"fallback\": the task's rule acts instead of a stop while the guard's condition holds "
+                      "(isolated: no fresh neighbour within 1.5 m for 3 ticks, until one is heard; obstacle: the policy's "
+                      "translation toward a close obstacle)",
+    "fallback_ticks": "robot ticks on which the fallback's rule drove (per robot in each test; per robot and test in a cell)",
+}
 
 #: what the table's words mean (written into every JSON)
 DEFINITIONS = {
@@ -572,7 +679,8 @@ def grid_figure(task: str, cells: Sequence[Cell], path: Path) -> Path:
 
     from runtime.files import atomic_output
 
-    panels = sorted({(c.faults, c.guard) for c in cells}, key=lambda fg: (["none", "mild", "harsh"].index(fg[0]) if fg[0] in ("none", "mild", "harsh") else 9, fg[1]))
+    order = {False: 0, True: 1, "fallback": 2}
+    panels = sorted({(c.faults, c.guard) for c in cells}, key=lambda fg: (["none", "mild", "harsh"].index(fg[0]) if fg[0] in ("none", "mild", "harsh") else 9, order.get(fg[1], 3)))
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
     labels = list(dict.fromkeys(c.policy for c in cells))
     for ax, (faults, guard) in zip(axes[0], panels):
@@ -589,7 +697,7 @@ def grid_figure(task: str, cells: Sequence[Cell], path: Path) -> Path:
         ax.set_yscale("symlog", linthresh=1.0)
         ax.set_ylim(bottom=0.0)  # D_T/n is never negative; sd bars below the mean are cut there
         ax.set_xlabel("robots")
-        ax.set_title(f"faults {faults}, guard {'on' if guard else 'off'}", fontsize=10)
+        ax.set_title(f"faults {faults}, guard {setting_label(guard)}", fontsize=10)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("final D_T/n (mean +- sd over seeds)")
     axes[0][0].legend(fontsize=8)

@@ -262,7 +262,8 @@ def _sil_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, metavar="FILE.onnx|rule:TASK",
                    help="ONNX policy or a rule policy such as rule:dispersion (default: the shipped one for --task)")
     p.add_argument("--guard", default="on", choices=GUARD_CHOICES,
-                   help="the runtimes' safety guard (default on, as on robots)")
+                   help="the runtimes' safety guard (default on, as on robots); fallback: the task's rule drives "
+                        "instead of a stop while the guard's condition holds")
     p.add_argument("--lockstep", action="store_true", help="deterministic: the twin steps when every robot answered "
                                                           "(default: real time, tau = 0.2 s)")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the report (per tick trajectory included) as JSON")
@@ -308,7 +309,7 @@ def sil_main(argv: list[str] | None = None) -> int:
             cut_links=tuple(args.cut_link), stop_when_settled=not args.no_settle_stop, timeout_s=args.timeout_s,
             record=args.record,
             work_dir=args.logs, keep_logs=args.logs is not None, neighbour_link=args.neighbour_link,
-            guard=args.guard == "on", live_view=live_view, mcap=args.mcap,
+            guard=args.guard, live_view=live_view, mcap=args.mcap,
             listen_host=SIL_HOST if args.listen is None else args.listen, gcs=tuple(_ground_station(args)[0]),
             origin=args.origin, firmware=args.firmware,
         )

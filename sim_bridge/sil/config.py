@@ -287,7 +287,7 @@ class SilConfig:
     keep_logs: bool = False
     neighbour_link: str | None = None
     runtime_log: bool = True
-    guard: bool = True  # the runtimes' safety guard (swarm-runtime --guard)
+    guard: bool | str = True  # the runtimes' safety guard: True/"on", False/"off" or "fallback" (swarm-runtime --guard)
     record: Path | None = None  # the bridge records each robot's link (runtime.recording; one file per robot)
     live_view: str | None = None  # the bridge serves its live top view at HOST:PORT (sim_bridge.sil.views.live_view)
     mcap: Path | None = None  # the bridge records the run as MCAP (sim_bridge.sil.views.mcap_log)

@@ -32,6 +32,7 @@ SIL_REPORT_TERMS: dict[str, str] = {
     ),
     "misses": "deadline misses: ticks the runtime's loop acted late or skipped",
     "guard": "policy actions the safety guard turned into stop (no fresh neighbour near, or an obstacle ahead)",
+    "rule": "with --guard fallback: ticks the task's rule drove instead of the policy while the guard's condition held",
     "down sent / lost": (
         "records the bridge (the firmware side) sent to the runtime, and how many of them the runtime "
         "did not receive"

@@ -348,7 +348,7 @@ class SilRun:
             argv.append("--insecure")  # its own SIL layout: swarm-sil warned when it leaves this machine
         if cfg.neighbour_link is not None:
             argv += ["--neighbour-link", cfg.neighbour_link]
-        argv += ["--guard", "on" if cfg.guard else "off"]
+        argv += ["--guard", cfg.guard if isinstance(cfg.guard, str) else ("on" if cfg.guard else "off")]
         argv += self.firmware.runtime_argv(cfg, robot_id, suffix)
         if not cfg.runtime_log:
             del argv[argv.index("--log"): argv.index("--log") + 2]

@@ -47,6 +47,7 @@ class RobotReport:
     failsafe_entries: int = 0
     lockstep_timeouts: int = 0
     guard_stops: int = 0  # policy actions the runtime's safety guard turned into stop
+    fallback_ticks: int = 0  # ticks the task's rule drove instead of the policy (swarm-runtime --guard fallback)
     commands_at_bridge: int = 0
     missed_ticks: int = 0  # ticks its wheels did not follow a command
     down_sent: int = 0  # bridge -> runtime records
@@ -147,6 +148,7 @@ def robot_report(robot_id: int, logs: list[Path], bridge_robot: dict[str, Any] |
         rep.failsafe_entries += int(stats.get("failsafe_entries", 0))
         rep.lockstep_timeouts += int(stats.get("lockstep_timeouts", 0))
         rep.guard_stops += int(stats.get("guard_isolated", 0)) + int(stats.get("guard_obstacle", 0))
+        rep.fallback_ticks += int(stats.get("guard_fallback", 0))
         fw = last.get("links", {}).get("firmware", {})
         runtime_sent += int(fw.get("sent", 0))
         runtime_received += int(fw.get("received", 0))
@@ -243,15 +245,17 @@ def format_report(report: SilReport) -> str:
         f"collisions {s.get('collisions')}   steps {s.get('steps_to_end')} ({end}, {s.get('steps')} ticks run)   "
         f"wall {report.wall_s:.1f} s   bridge overruns {s.get('overruns', 0)}",
     ]
+    fallback = any(r.fallback_ticks for r in report.robots)  # a column only where the rule drove
     head = (
         f"  {'robot':>5} {'ticks':>5} | {'step ms p50':>11} {'p99':>6} | {'resp ms p50':>11} {'p99':>6} | "
-        f"{'misses':>6} {'guard':>5} | {'down sent':>9} {'lost':>5} | {'up sent':>7} {'lost':>5} | {'gaps':>4} {'bad':>3} {'rej':>4} | events"
+        f"{'misses':>6} {'guard':>5}" + (f" {'rule':>5}" if fallback else "") + f" | {'down sent':>9} {'lost':>5} | {'up sent':>7} {'lost':>5} | {'gaps':>4} {'bad':>3} {'rej':>4} | events"
     )
     lines += [head, "  " + "-" * (len(head) - 2)]
     for r in report.robots:
         lines.append(
             f"  {r.robot_id:>5} {r.ticks:>5} | {_fmt(r.latency_ms_p50, 3):>11} {_fmt(r.latency_ms_p99, 3):>6} | "
-            f"{_fmt(r.response_ms_p50, 1):>11} {_fmt(r.response_ms_p99, 1):>6} | {r.deadline_misses:>6} {r.guard_stops:>5} | "
+            f"{_fmt(r.response_ms_p50, 1):>11} {_fmt(r.response_ms_p99, 1):>6} | {r.deadline_misses:>6} {r.guard_stops:>5}"
+            + (f" {r.fallback_ticks:>5}" if fallback else "") + " | "
             f"{r.down_sent:>9} {r.down_lost:>5} | {r.up_sent:>7} {r.up_lost:>5} | {r.dropped:>4} {r.malformed:>3} "
             f"{r.rejected:>4} | {', '.join(r.events) or '-'}"
         )

@@ -133,7 +133,7 @@ def test_reset_forgets_isolation_and_rows_are_independent():
 
 
 def test_bad_guard_settings_are_refused_with_what_is_valid():
-    with pytest.raises(UnknownNameError, match="on, off"):
+    with pytest.raises(UnknownNameError, match="on, off, fallback"):
         parse_guard("maybe")
     assert parse_guard("off") is None and parse_guard("on") == GuardConfig()
     with pytest.raises(ConfigError, match="isolation_ticks"):

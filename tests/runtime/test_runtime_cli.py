@@ -76,7 +76,7 @@ def _refusals(model: Path, foreign: Path, busy_port: int, key: Path) -> dict[str
         "port base with an address": (["--robot-id", "3", *m, "--port-base", "100", "--firmware-link", "can:virtual:x"], "--port-base"),
         "unknown rule": (["--robot-id", "3", "--model", "rule:flock"], "rules: rule:aggregation, rule:chain, rule:dispersion, rule:square_lattice"),
         "bad rule parameter": (["--robot-id", "3", "--model", "rule:chain:spacing=1"], "did you mean 'spacing_m'"),
-        "unknown guard value": (["--robot-id", "3", *m, "--guard", "maybe"], "--guard must be one of on, off; got 'maybe'"),
+        "unknown guard value": (["--robot-id", "3", *m, "--guard", "maybe"], "--guard must be one of on, off, fallback; got 'maybe'"),
     }
 
 
