@@ -9,8 +9,11 @@ its trajectory and the task's per-robot discrepancy D_i:
 * a **tail robot** is a live robot (the fault model did not fail it) that is a runaway
   (:func:`training.evaluate.runaway_robots`) or whose final D_i exceeds both
   ``TAIL_FACTOR`` x the test's median final D_i and the task's floor
-  ``TAIL_FLOOR[task]`` (the D_i of a robot ~0.1 m off the task's spacing; aggregation: a
-  robot with nobody within sensing range has D_i ~85, a well packed one ~20-40).
+  ``TAIL_FLOOR[task]`` (the D_i of a robot ~0.1 m off the task's spacing), or, in
+  aggregation, whose nearest robot ended farther than ``AGGREGATION_TAIL_NEAREST_M``
+  (centre to centre): the aggregation D_i saturates (every robot of a loose and of a
+  tight 9-robot cluster alike scores 69-77), so it cannot single out the robots that
+  stopped short of the others.
 
 Classes, the first that applies, on the last ``TAIL_WINDOW_TICKS`` ticks of the test
 (``path`` = distance its centre travelled, ``net`` = start-to-end displacement,
@@ -39,7 +42,7 @@ span: if the rule moves where the policy holds still, the window carried what wa
 
 Whether the window can tell the situation apart: each tail robot's final step block is
 compared with the final step blocks of every *well placed* robot (live, not a tail robot,
-final D_i at most the task's floor) of the same evaluation, policy and rule alike; the
+final D_i at most the task's floor; aggregation: not a tail robot) of the same evaluation, policy and rule alike; the
 smallest largest-feature difference over the geometric features (own readings, neighbour
 readings, distances and bearings; not the previous action) is its ``twin_distance``.  A
 tail robot with a twin closer than ``TWIN_DISTANCE`` sees what a robot that should stop
@@ -104,6 +107,9 @@ TAIL_FACTOR = 4.0
 TAIL_FLOOR = {"dispersion": 30.0, "chain": 10.0, "square_lattice": 20.0, "aggregation": 60.0}
 #: tasks without a floor of their own use this one
 TAIL_FLOOR_DEFAULT = 30.0
+#: aggregation: a robot whose nearest robot is farther than this (centre to centre; touching is
+#: 0.074 m, rule:aggregation stops at 0.10 m) has not joined the cluster
+AGGREGATION_TAIL_NEAREST_M = 0.20
 #: groups are robots connected at this many times the task's spacing (aggregation: half the sensing range)
 SPLIT_LINK_FACTOR = 2.0
 SPLIT_MIN_ROBOTS = 2
@@ -318,9 +324,6 @@ def tail_robots(
     median = float(np.median(live)) if live.size else 0.0
     runaway = runaway_robots(poses[0, :, :2], poses[-1, :, :2], alive)
     threshold = max(TAIL_FLOOR.get(task, TAIL_FLOOR_DEFAULT), TAIL_FACTOR * median)
-    tail = np.nonzero(alive & ((final > threshold) | runaway))[0]
-    if tail.size == 0:
-        return []
     span = min(TAIL_WINDOW_TICKS, poses.shape[0] - 1)
     groups = _groups(poses[-1, :, :2], SPLIT_LINK_FACTOR * task_spacing_m(task))
     sizes = np.bincount(groups)
@@ -332,6 +335,10 @@ def tail_robots(
     gap[:, idx, idx] = np.inf
     touching = (gap <= contract.body_diameter_m + CONTACT_TOLERANCE_M).any(axis=2)
     true_nearest = gap[-1].min(axis=1)
+    apart = true_nearest > AGGREGATION_TAIL_NEAREST_M if task == "aggregation" else np.zeros(n, dtype=bool)
+    tail = np.nonzero(alive & ((final > threshold) | runaway | apart))[0]
+    if tail.size == 0:
+        return []
     rule = _task_rule(task, contract)
     total = float(final.sum())
     scores = arrays.get("scores")
@@ -370,7 +377,9 @@ def well_placed_blocks(task: str, arrays: dict[str, np.ndarray], contract: Contr
     if not arrays["windows"].shape[0]:
         return np.zeros((0, len(_geometric(contract))), np.float32)
     final = arrays["discrepancy"][-1]
-    good = np.asarray(arrays["alive"], dtype=bool) & (final <= TAIL_FLOOR.get(task, TAIL_FLOOR_DEFAULT))
+    # aggregation's D_i saturates: there "well placed" is "not a tail robot" (in the cluster)
+    placed = final <= TAIL_FLOOR.get(task, TAIL_FLOOR_DEFAULT) if task != "aggregation" else np.ones(final.shape, bool)
+    good = np.asarray(arrays["alive"], dtype=bool) & placed
     good[[t.robot for t in tail]] = False
     return arrays["windows"][-1, good, -1][:, _geometric(contract)].astype(np.float32)
 
@@ -562,7 +571,8 @@ def write_tail_json(path: Path, task: str, grid: Any, models: dict[str, Any], ta
         "models": models,
         "definitions": {
             "tail_robot": f"a live robot that is a runaway or whose final D_i > max({TAIL_FACTOR} x the test's median D_i, "
-                          f"{TAIL_FLOOR.get(task, TAIL_FLOOR_DEFAULT)})",
+                          f"{TAIL_FLOOR.get(task, TAIL_FLOOR_DEFAULT)})"
+                          + (f" or whose nearest robot ended > {AGGREGATION_TAIL_NEAREST_M} m away" if task == "aggregation" else ""),
             "span": f"the last {TAIL_WINDOW_TICKS} ticks of the test",
             "classes": {
                 "runaway": "the evaluation's runaway robot (ended > 2 m from every other robot)",

@@ -167,3 +167,14 @@ def test_a_tail_robot_that_sees_what_a_well_placed_robot_sees_has_a_twin():
     robots = tail_robots("dispersion", arrays, CONTRACT_V1, policy="p", faults="none", guarded=False, run_seed=1, test=0)
     add_twin_distances(robots, good, CONTRACT_V1)
     assert robots[0].twin_distance == pytest.approx(0.275, abs=1e-6)
+
+
+def test_in_aggregation_a_robot_that_stopped_short_of_the_cluster_is_a_tail_robot_whatever_its_saturated_d_i():
+    from training.tail import AGGREGATION_TAIL_NEAREST_M
+
+    # four touching robots and one 0.25 m from its nearest: every D_i alike (the density measure saturates)
+    xy = np.array([[0.0, 0.0], [0.08, 0.0], [0.0, 0.08], [0.08, 0.08], [0.33, 0.08]])
+    robots = tail_robots("aggregation", _arrays(xy, xy, np.full(5, 72.8)), CONTRACT_V1, policy="p", faults="none",
+                         guarded=False, run_seed=1, test=0)
+    assert 0.25 > AGGREGATION_TAIL_NEAREST_M
+    assert [(t.robot, t.failure) for t in robots] == [(4, "stopped")]
