@@ -164,8 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     from runtime.keys import load_signing_key
     from runtime.loop import RobotRuntime, RuntimeConfig
     from runtime.model_integrity import parse_sha256
-    from runtime.policy import load_policy_for
-    from runtime.policy_c_manifest import is_c_policy_folder
+    from runtime.policies import open_policy
 
     links: list[Any] = []
     log_file: TextIO | None = None
@@ -182,12 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         key = load_signing_key(None, args.signing_key) if args.signing_key is not None else None
         # the model first: a refused model must not leave a port bound, even briefly
         task = args.task or ("dispersion" if args.model is None else None)
-        if is_c_policy_folder(args.model):  # a folder written by swarm-export --target c99
-            from runtime.policy_c import CPolicy
-
-            policy = CPolicy(args.model, config.contract, expected_sha256=pinned, swarm_key=key)
-        else:
-            policy = load_policy_for(task, args.model, config.contract, expected_sha256=pinned, swarm_key=key)
+        policy = open_policy(args.model, config.contract, task=task, expected_sha256=pinned, swarm_key=key)
         frame = {"velocity_frame": args.mavlink_frame} if args.mavlink_frame is not None else {}
         links.append(_open(firmware_address, args.robot_id, "runtime", args.signing_key, **frame))
         if neighbour_address is not None:

@@ -28,11 +28,11 @@ from typing import Any
 import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract, contract_diff
-from runtime.errors import ConfigError, ContractError, UnknownNameError
+from runtime.errors import ContractError, UnknownNameError
 from runtime.model_integrity import check_digest, check_pin_and_signature, read_seal
 from runtime.onnx_file import OnnxFileError, external_tensor_count
 
-__all__ = ["OnnxPolicy", "PolicyError", "shipped_model_path", "shipped_tasks", "load_policy_for", "METADATA_KEYS"]
+__all__ = ["OnnxPolicy", "PolicyError", "shipped_model_path", "shipped_tasks", "METADATA_KEYS"]
 
 log = logging.getLogger(__name__)
 
@@ -186,27 +186,16 @@ class OnnxPolicy:
     def act_batch(self, windows: np.ndarray) -> np.ndarray:
         return np.argmax(self.q_values(windows), axis=1).astype(np.int64)
 
+    requires = ("onnxruntime",)
+
+    def describe(self) -> dict[str, Any]:
+        """What a table records of this model (``runtime.policies.Policy``)."""
+        return {"path": str(self.path), "task": self.task, "format": "onnx", "fingerprint": self.contract_fingerprint,
+                "training_summary": self.training_summary}
+
     @property
     def training_summary(self) -> dict[str, Any]:
         try:
             return json.loads(self.metadata.get("swarm.training_summary", "{}"))
         except json.JSONDecodeError:
             return {}
-
-
-def load_policy_for(task: str | None, model: str | Path | None, contract: Contract = CONTRACT_V1, *,
-                    expected_sha256: str | None = None, swarm_key: bytes | None = None) -> Any:
-    """``--model`` if given (an ONNX file or a ``rule:`` name), else the shipped policy of ``--task``.
-
-    ``expected_sha256`` and ``swarm_key``: the integrity checks of :class:`OnnxPolicy`.
-    """
-    from runtime.rules import is_rule_spec, load_rule
-
-    if is_rule_spec(model):
-        if expected_sha256 is not None:
-            raise ConfigError(f"--model-sha256 pins a model file; {model} is a rule policy, which has none")
-        return load_rule(str(model), contract)
-    if model is None and task is None:
-        raise ConfigError("give --task (to use the shipped policy) or --model FILE.onnx")
-    path = model if model is not None else shipped_model_path(str(task))
-    return OnnxPolicy(path, contract, expected_sha256=expected_sha256, swarm_key=swarm_key)

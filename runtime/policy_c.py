@@ -315,6 +315,13 @@ class CPolicy:
     def act_batch(self, windows: np.ndarray) -> np.ndarray:
         return np.argmax(self.q_values(windows), axis=1).astype(np.int64)
 
+    requires = ("the folder's libswarm_policy.so, built here (make: a C compiler)",)
+
+    def describe(self) -> dict[str, Any]:
+        """What a table records of this export (``runtime.policies.Policy``)."""
+        return {"path": str(self.path), "task": self.task, "format": "c99", "fingerprint": self.contract_fingerprint,
+                "training_summary": self.training_summary}
+
     @property
     def training_summary(self) -> dict[str, Any]:
         summary = self.metadata.get("training_summary", {})

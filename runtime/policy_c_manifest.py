@@ -36,7 +36,6 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
-from pathlib import Path
 from typing import Any
 
 from runtime.model_integrity import IntegrityError, model_signing_key
@@ -55,7 +54,6 @@ __all__ = [
     "manifest_bytes",
     "seal_manifest",
     "check_manifest_seal",
-    "is_c_policy_folder",
 ]
 
 MANIFEST_NAME = "swarm_policy.json"
@@ -111,8 +109,3 @@ def check_manifest_seal(manifest: dict[str, Any], name: str, swarm_key: bytes | 
         raise IntegrityError(f"{name}: its signature does not verify with this --signing-key: the policy was "
                              "changed after it was signed, or signed with another key")
     return True
-
-
-def is_c_policy_folder(model: str | Path | None) -> bool:
-    """Whether a ``--model`` value names a folder (a C export) rather than a file or a rule."""
-    return model is not None and Path(model).is_dir()

@@ -54,8 +54,9 @@ def _parser() -> argparse.ArgumentParser:
                        quiet_help="print only the verdict line")
     p.add_argument("recording", type=Path, metavar="FILE", help="the recording (" + ", ".join(RECORDING_FORMATS) + ")")
     which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--model", metavar="FILE.onnx|rule:TASK",
-                       help="the policy to replay: an ONNX file written by swarm-export, or " + ", ".join(rule_names()))
+    which.add_argument("--model", metavar="FILE.onnx|DIR|rule:TASK",
+                       help="the policy to replay: an ONNX file written by swarm-export, a folder written by "
+                            "swarm-export --target c99 (runs its compiled C), or " + ", ".join(rule_names()))
     which.add_argument("--task", help="replay the policy shipped for this task")
     p.add_argument("--robot-id", type=int, metavar="N", help="replay only this robot (default: every robot recorded)")
     mode = p.add_mutually_exclusive_group()
@@ -80,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     setup_logging(args, default=logging.WARNING)
     from runtime.files import check_output_path
-    from runtime.policy import load_policy_for
+    from runtime.policies import open_policy
     from runtime.recording_reader import read_recording
     from runtime.replay import ReplaySettings, recorded_robots, replay_robot
 
@@ -102,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"{args.recording}: no WheelCommands of robot {args.robot_id}; robots recorded: "
                               + ", ".join(map(str, robots)))
         robots = [args.robot_id]
-    policy = load_policy_for(args.task, args.model)
+    policy = open_policy(args.model, task=args.task)
     log_file: TextIO | None = None
     if args.log is not None:
         try:

@@ -262,6 +262,12 @@ class RulePolicy:
         w = np.asarray(window, dtype=np.float32)
         return int(self.act_batch(w[None] if w.ndim == 2 else w)[0])
 
+    requires: tuple[str, ...] = ()  # numpy only
+
+    def describe(self) -> dict[str, Any]:
+        """What a table records of this rule (``runtime.policies.Policy``)."""
+        return {"path": self.path, "task": self.task, "format": "rule", "params": dataclasses.asdict(self.params)}
+
 
 def spec_of(task: str, params: SteerParams) -> str:
     """The ``rule:`` name that rebuilds ``params`` (defaults left out)."""

@@ -60,12 +60,12 @@ def test_quiet_and_verbose_exclude_each_other(prog, capsys):
 
 
 def test_a_defect_is_one_line_and_exit_1_with_the_traceback_under_verbose(monkeypatch, capsys, caplog):
-    import runtime.policy
+    import runtime.policies
 
     def broken(*args, **kwargs):
         raise ZeroDivisionError("a defect")
 
-    monkeypatch.setattr(runtime.policy, "load_policy_for", broken)
+    monkeypatch.setattr(runtime.policies, "open_policy", broken)
     assert runtime_main(["--robot-id", "3"]) == EXIT_INTERNAL
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == ("swarm-runtime: error: internal error: ZeroDivisionError: a defect "

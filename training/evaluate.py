@@ -320,40 +320,28 @@ def parse_robot_range(text: str) -> tuple[int, ...]:
 # Many seeds, fault profiles, sizes and policies: the grid behind the shipped tables
 # ================================================================================================
 def load_policy(spec: str | Path, task: str | None = None) -> tuple[Any, dict[str, Any]]:
-    """A policy and a description of it from ``spec``: ``rule:<task>...``, a ``.onnx`` or a ``.pt``.
+    """A policy and a description of it from ``spec``: any ``--model`` (:func:`runtime.policies.open_policy`:
+    ``rule:<task>...``, an ``.onnx``, a C export folder, a ``.pt``) or ``global:<task>`` (the expert).
 
-    ``.onnx`` and rules need no torch.  ``task`` (when given) must match the model's own.
+    ``.onnx``, C exports and rules need no torch.  ``task`` (when given) must match the model's own.
     """
-    from runtime.rules import is_rule_spec, load_rule
-
-    if is_rule_spec(spec):
-        rule = load_rule(str(spec))
-        if task is not None and rule.task != task:
-            raise ConfigError(f"{spec} is the {rule.task!r} rule, not {task!r}")
-        return rule, {"path": rule.path, "task": rule.task, "format": "rule", "params": asdict(rule.params)}
+    import training.model_io  # noqa: F401  (registers .pt with runtime.policies)
+    from runtime.policies import open_policy
+    from runtime.rules import is_rule_spec
     from training.experts import ExpertPolicy, is_expert_spec, load_expert
 
     if is_expert_spec(spec):  # global:<task>, the centralised expert (training.experts): a bar, not deployable
         expert_task = str(spec).partition(":")[2]
         load_expert(str(spec), task or expert_task)  # unknown or another task's: one line
         return ExpertPolicy(expert_task), {"path": str(spec), "task": expert_task, "format": "expert"}
-    path = Path(spec)
-    if not path.exists():
-        raise ConfigError(f"model file {path} does not exist (or give a rule: {', '.join(_rule_names())})")
-    if path.suffix == ".onnx":
-        from runtime.policy import OnnxPolicy
-
-        policy = OnnxPolicy(path)
-        if task is not None and policy.task and policy.task != task:
-            raise ConfigError(f"{path} is a {policy.task!r} model, not {task!r}")
-        return policy, {"path": str(path), "task": policy.task, "format": "onnx", "fingerprint": policy.contract_fingerprint,
-                        "training_summary": policy.training_summary}
-    from training.model_io import TorchPolicy, load_model
-
-    model = load_model(path, task=task)
-    info = {"path": str(path), "task": model.task, "format": "pt", "preset": model.preset, "seed": model.seed,
-            "commit": model.raw.get("commit", "")}
-    return TorchPolicy(model), info
+    if not is_rule_spec(spec) and not Path(spec).exists():
+        raise ConfigError(f"model file {spec} does not exist (or give a rule: {', '.join(_rule_names())})")
+    policy = open_policy(spec, task=task)
+    info = policy.describe()
+    if task is not None and policy.task and policy.task != task:
+        what = "rule" if info["format"] == "rule" else "model"
+        raise ConfigError(f"{spec} is {'the' if what == 'rule' else 'a'} {policy.task!r} {what}, not {task!r}")
+    return policy, info
 
 
 def _rule_names() -> tuple[str, ...]:

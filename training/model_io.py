@@ -21,6 +21,7 @@ import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract, contract_diff
 from runtime.errors import ConfigError, ContractError
+from runtime.policies import register_format
 
 __all__ = ["LoadedModel", "load_model", "TorchPolicy"]
 
@@ -100,3 +101,25 @@ class TorchPolicy:
 
         with torch.inference_mode():
             return self.model.network(torch.from_numpy(np.ascontiguousarray(windows, dtype=np.float32))).numpy()
+
+    requires = ("torch",)
+
+    def act(self, window: np.ndarray) -> int:
+        w = np.asarray(window, dtype=np.float32)
+        return int(self.act_batch(w[None] if w.ndim == 2 else w)[0])
+
+    def act_batch(self, windows: np.ndarray) -> np.ndarray:
+        return np.argmax(self.q_values(windows), axis=1).astype(np.int64)
+
+    def describe(self) -> dict[str, Any]:
+        """What a table records of this checkpoint (``runtime.policies.Policy``)."""
+        m = self.model
+        return {"path": str(m.path), "task": m.task, "format": "pt", "preset": m.preset, "seed": m.seed,
+                "commit": m.raw.get("commit", "")}
+
+
+def _open_checkpoint(path: Path, contract: Contract, task: str | None) -> TorchPolicy:
+    return TorchPolicy(load_model(path, task=task, contract=contract))
+
+
+register_format(".pt", _open_checkpoint)  # --model FILE.pt opens through runtime.policies wherever training is

@@ -259,8 +259,9 @@ def _sil_parser() -> argparse.ArgumentParser:
         quiet_help="warnings and errors only (the default here; -v shows progress)", epilog=_glossary("sil"),
     )
     _episode_options(p, required=False)
-    p.add_argument("--model", default=None, metavar="FILE.onnx|rule:TASK",
-                   help="ONNX policy or a rule policy such as rule:dispersion (default: the shipped one for --task)")
+    p.add_argument("--model", default=None, metavar="FILE.onnx|DIR|rule:TASK",
+                   help="ONNX policy, C export folder (swarm-export --target c99) or a rule policy such as "
+                        "rule:dispersion (default: the shipped one for --task)")
     p.add_argument("--guard", default="on", choices=GUARD_CHOICES,
                    help="the runtimes' safety guard (default on, as on robots); fallback: the task's rule drives "
                         "instead of a stop while the guard's condition holds")

@@ -85,16 +85,14 @@ class _Checked:
     config: SilConfig
     bridge: BridgeConfig
     plan: LinkPlan
-    model: Path | str  # an ONNX file or a rule: name
+    model: Path | str  # what every runtime gets as --model
     signing_key: bytes | None
 
 
 def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
     """Every check that can fail before a process starts (see the module docstring)."""
     from runtime.keys import load_signing_key
-    from runtime.policy import OnnxPolicy, shipped_model_path
-    from runtime.policy_c import CPolicy
-    from runtime.rules import is_rule_spec, load_rule
+    from runtime.policies import open_policy
 
     if isinstance(config.steps, bool) or not isinstance(config.steps, int) or config.steps < 1:
         raise ConfigError(f"--steps must be an integer >= 1; got {config.steps!r}")
@@ -109,13 +107,8 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
         for robot_id, tick in pairs:
             if not (1 <= robot_id <= n and tick >= 0):
                 raise ConfigError(f"{name} takes ROBOT@TICK with robot 1..{n} and tick >= 0; got {robot_id}@{tick}")
-    if is_rule_spec(config.model):
-        model: Path | str = str(config.model)
-        policy = load_rule(model, contract)  # refuses an unknown rule or a bad parameter
-    else:
-        model = Path(config.model) if config.model is not None else shipped_model_path(config.task)
-        # refuses a model built for another contract; a folder is a C export (swarm-export --target c99)
-        policy = CPolicy(model, contract) if model.is_dir() else OnnxPolicy(model, contract)
+    policy = open_policy(config.model, contract, task=config.task)  # refuses what a runtime would refuse
+    model = policy.describe()["path"] if config.model is None else config.model  # None: the shipped one
     if policy.task and policy.task != config.task:
         log.warning("model %s was exported for task %r; running it on %r", model, policy.task, config.task)
     _probe_links(plan, n)

@@ -63,6 +63,11 @@ class RobotReport:
     events: list[str] = field(default_factory=list)
 
 
+#: the bridge summary's figures a report repeats at its top
+_HEADLINE = ("task", "n_robots", "mode", "link", "faults", "firmware", "seed", "steps", "steps_to_end", "settled",
+             "end_reason", "initial_discrepancy_per_robot", "final_discrepancy_per_robot", "collisions")
+
+
 @dataclass
 class SilReport:
     """What ``swarm-sil`` prints and writes (``to_dict`` for ``--json``)."""
@@ -85,19 +90,7 @@ class SilReport:
             "kind": "swarm-sil report",
             "ok": self.ok,
             "config": self.config,
-            "task": s.get("task"),
-            "n_robots": s.get("n_robots"),
-            "mode": s.get("mode"),
-            "link": s.get("link"),
-            "faults": s.get("faults"),
-            "seed": s.get("seed"),
-            "steps": s.get("steps"),
-            "steps_to_end": s.get("steps_to_end"),
-            "settled": s.get("settled"),
-            "end_reason": s.get("end_reason"),
-            "initial_discrepancy_per_robot": s.get("initial_discrepancy_per_robot"),
-            "final_discrepancy_per_robot": s.get("final_discrepancy_per_robot"),
-            "collisions": s.get("collisions"),
+            **{k: s.get(k) for k in _HEADLINE},
             "deadline_misses": sum(r.deadline_misses for r in self.robots),
             "wall_s": self.wall_s,
             "crashed": self.crashed,

@@ -151,3 +151,13 @@ def test_bad_input_is_one_line_and_exit_2(recordings, policy_model, tmp_path, ca
         captured = capsys.readouterr()
         assert captured.err.count("\n") == 1 and captured.err.startswith("swarm-replay: error: "), (name, captured.err)
         assert expected in captured.err, (name, captured.err)
+
+
+def test_a_c_export_replays_the_run_of_the_onnx_it_was_exported_from(shipped_c_export, tmp_path, capsys):
+    """``swarm-replay FILE --model DIR/``: the C export's commands are the recorded ONNX runtime's."""
+    from runtime.policy import OnnxPolicy, shipped_model_path
+
+    path = tmp_path / "onnx.tlog"
+    record_scripted_run(path, OnnxPolicy(shipped_model_path("dispersion")), lockstep=True)
+    assert main([str(path), "--model", str(shipped_c_export), "--guard", "off"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == "swarm-replay: identical: 40 of 40 commands"

@@ -12,7 +12,7 @@ import pytest
 
 from runtime.contract import CONTRACT_V1, Action, build_step_features, readings_from_distances
 from runtime.errors import ConfigError, UnknownNameError
-from runtime.policy import load_policy_for
+from runtime.policies import open_policy
 from runtime.rules import DispersionRule, load_rule, rule_names
 
 NOTHING = (np.inf,) * 8
@@ -103,8 +103,8 @@ def test_the_runtime_loads_a_rule_by_name_without_torch_or_onnxruntime():
         from runtime.links import open_link
         from runtime.loop import RobotRuntime, RuntimeConfig
         from runtime.messages import NeighbourState, SensorFrame, WheelCommand
-        from runtime.policy import load_policy_for
-        policy = load_policy_for(None, "rule:dispersion")
+        from runtime.policies import open_policy
+        policy = open_policy("rule:dispersion")
         link = open_link("can:virtual:rules-no-torch", robot_id=3)
         rt = RobotRuntime(RuntimeConfig(3, lockstep=True, lockstep_timeout_s=0.01), policy, link)
         rt.handle(NeighbourState(4, 0, 0.0, (0.2, 0.0, 0.0), (float("inf"),) * 8), 0.0)
@@ -120,6 +120,6 @@ def test_the_runtime_loads_a_rule_by_name_without_torch_or_onnxruntime():
     assert "OK []" in out.stdout
 
 
-def test_load_policy_for_names_the_valid_rules():
+def test_open_policy_names_the_valid_rules():
     with pytest.raises(UnknownNameError, match="rules: rule:aggregation"):
-        load_policy_for(None, "rule:nope")
+        open_policy("rule:nope")

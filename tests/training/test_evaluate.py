@@ -107,3 +107,20 @@ def test_bad_swarm_eval_input_is_one_line_exit_2_naming_what_is_valid(argv, says
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("swarm-eval: error: ")
     assert says in err
+
+
+def test_swarm_eval_runs_a_c_export_as_the_onnx_it_was_exported_from(shipped_c_export, tmp_path, capsys):
+    """``swarm-eval --model DIR/``: the C export's table is the ONNX model's, its format recorded."""
+    from runtime.policy import shipped_model_path
+
+    tables = {}
+    for name, model in (("onnx", shipped_model_path("dispersion")), ("c99", shipped_c_export)):
+        out = tmp_path / f"{name}.json"
+        assert eval_main(["--model", str(model), "--robots", "3", "--tests", "2", "--baseline", "none", "--json",
+                          str(out), "--quiet"]) == 0
+        tables[name] = json.loads(out.read_text())
+    capsys.readouterr()
+    assert tables["c99"]["models"]["policy"]["format"] == "c99"
+    assert tables["c99"]["models"]["policy"]["fingerprint"] == tables["onnx"]["models"]["policy"]["fingerprint"]
+    assert tables["c99"]["tests"] == tables["onnx"]["tests"] and len(tables["c99"]["tests"]) == 2
+    assert tables["c99"]["cells"] == tables["onnx"]["cells"]
