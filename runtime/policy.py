@@ -186,7 +186,7 @@ class OnnxPolicy:
     def act_batch(self, windows: np.ndarray) -> np.ndarray:
         return np.argmax(self.q_values(windows), axis=1).astype(np.int64)
 
-    requires = ("onnxruntime",)
+    requires: tuple[str, ...] = ("onnxruntime",)
 
     def describe(self) -> dict[str, Any]:
         """What a table records of this model (``runtime.policies.Policy``)."""

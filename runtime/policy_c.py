@@ -315,7 +315,7 @@ class CPolicy:
     def act_batch(self, windows: np.ndarray) -> np.ndarray:
         return np.argmax(self.q_values(windows), axis=1).astype(np.int64)
 
-    requires = ("the folder's libswarm_policy.so, built here (make: a C compiler)",)
+    requires: tuple[str, ...] = ("the folder's libswarm_policy.so, built here (make: a C compiler)",)
 
     def describe(self) -> dict[str, Any]:
         """What a table records of this export (``runtime.policies.Policy``)."""

@@ -102,7 +102,7 @@ class TorchPolicy:
         with torch.inference_mode():
             return self.model.network(torch.from_numpy(np.ascontiguousarray(windows, dtype=np.float32))).numpy()
 
-    requires = ("torch",)
+    requires: tuple[str, ...] = ("torch",)
 
     def act(self, window: np.ndarray) -> int:
         w = np.asarray(window, dtype=np.float32)

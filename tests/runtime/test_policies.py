@@ -20,7 +20,7 @@ def _windows(n: int = 64) -> np.ndarray:
     return rng.uniform(0.0, 1.0, size=(n, 4, 33)).astype(np.float32)
 
 
-@pytest.mark.parametrize("form", ["shipped", "onnx", "rule", "c99"])
+@pytest.mark.parametrize("form", ["shipped", "onnx", "rule", pytest.param("c99", marks=pytest.mark.slow)])
 def test_every_model_form_opens_to_one_protocol(form, request):
     spec = {"shipped": None, "onnx": shipped_model_path("dispersion"), "rule": "rule:dispersion:spacing_m=0.3"}.get(form)
     if form == "c99":
@@ -35,6 +35,7 @@ def test_every_model_form_opens_to_one_protocol(form, request):
     assert policy.act(_windows(1)[0]) == int(actions[0])
 
 
+@pytest.mark.slow  # the C export builds once (~15 s on a loaded machine)
 def test_a_c_export_acts_as_the_onnx_it_was_exported_from(shipped_c_export):
     onnx, c99 = open_policy(shipped_model_path("dispersion")), open_policy(shipped_c_export)
     windows = _windows(500)

@@ -153,6 +153,7 @@ def test_bad_input_is_one_line_and_exit_2(recordings, policy_model, tmp_path, ca
         assert expected in captured.err, (name, captured.err)
 
 
+@pytest.mark.slow  # the C export builds once per session
 def test_a_c_export_replays_the_run_of_the_onnx_it_was_exported_from(shipped_c_export, tmp_path, capsys):
     """``swarm-replay FILE --model DIR/``: the C export's commands are the recorded ONNX runtime's."""
     from runtime.policy import OnnxPolicy, shipped_model_path

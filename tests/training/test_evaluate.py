@@ -109,6 +109,7 @@ def test_bad_swarm_eval_input_is_one_line_exit_2_naming_what_is_valid(argv, says
     assert says in err
 
 
+@pytest.mark.slow  # the C export builds once per session
 def test_swarm_eval_runs_a_c_export_as_the_onnx_it_was_exported_from(shipped_c_export, tmp_path, capsys):
     """``swarm-eval --model DIR/``: the C export's table is the ONNX model's, its format recorded."""
     from runtime.policy import shipped_model_path
