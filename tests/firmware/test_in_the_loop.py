@@ -5,8 +5,9 @@
 * ``swarm-sil --firmware c``: the bridge keeps the physics (and on MAVLink the radio, through
   the physics port), one C firmware process per robot talks to its runtime over MAVLink
   (signed) and CAN; every tick every robot is driven and the swarm disperses;
-* the views work with the C firmware as with the emulated one: the live view serves the run,
-  the MCAP file records it (a cut link included), ``--record`` records each robot's link.
+* the views work with the C firmware as with the emulated one: the live view serves the run, a
+  ground station lists every robot, the MCAP file records it (a cut link included), ``--record``
+  records each robot's link.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import pytest
 import json
 import socket
 import threading
+import time
 import urllib.request
 
 from runtime.messages import RobotStatus
@@ -94,11 +96,14 @@ def test_swarm_sil_with_the_c_firmware_drives_every_robot_every_tick(standin_pro
 
 
 @pytest.mark.slow
-def test_swarm_sil_with_the_c_firmware_serves_the_live_view_records_mcap_and_each_robots_link(
+def test_swarm_sil_with_the_c_firmware_serves_the_live_view_the_gcs_records_mcap_and_each_robots_link(
         standin_program, used_ports, tmp_path):
     """The views of the emulated rig, with the C firmware in the loop; robot 2's link is cut at tick 12."""
     pytest.importorskip("mcap")
+    from pymavlink import mavutil
+
     from tests.sim_bridge.test_mcap import _read
+    from tests.support.network import free_udp_port
 
     n, steps = 3, 25
     base = free_port_base(n + 1) + 1
@@ -106,16 +111,22 @@ def test_swarm_sil_with_the_c_firmware_serves_the_live_view_records_mcap_and_eac
     with socket.socket() as probe:  # a free TCP port for the live view
         probe.bind(("127.0.0.1", 0))
         view_port = probe.getsockname()[1]
+    gcs_port = free_udp_port()
+    used_ports.append(gcs_port)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
     states: list[dict] = []
+    heard: dict[int, set[str]] = {}
     done = threading.Event()
 
-    def poll() -> None:  # the page's own request, while the run goes on
+    def poll() -> None:  # the page's own request and a ground station, while the run goes on
         while not done.wait(0.1):
             try:
                 with urllib.request.urlopen(f"http://127.0.0.1:{view_port}/state.json", timeout=2.0) as answer:
                     states.append(json.load(answer))
             except OSError:
                 pass  # not serving yet, or already gone
+            while (msg := gcs.recv_match(blocking=False)) is not None:
+                heard.setdefault(msg.get_srcSystem(), set()).add(msg.get_type())
 
     poller = threading.Thread(target=poll)
     poller.start()
@@ -123,14 +134,19 @@ def test_swarm_sil_with_the_c_firmware_serves_the_live_view_records_mcap_and_eac
     try:
         report = run_sil(SilConfig(task="dispersion", n_robots=n, steps=steps, stop_when_settled=False, port_base=base,
                                    firmware="c", live_view=f"127.0.0.1:{view_port}", mcap=mcap_path, record=tlog,
-                                   cut_links=((2, 12),), work_dir=tmp_path / "logs", keep_logs=True))
+                                   gcs=(f"mavlink:udpout:127.0.0.1:{gcs_port}",), cut_links=((2, 12),),
+                                   work_dir=tmp_path / "logs", keep_logs=True))
+        time.sleep(0.3)  # the feed's last datagrams
     finally:
         done.set()
         poller.join(5.0)
+        gcs.close()
     s = report.summary
     assert report.ok, report.crashed
     assert s["firmware"] == "external" and s["steps"] == steps
 
+    for robot_id in range(1, n + 1):  # the ground station lists every robot, positions and the episode's end
+        assert {"HEARTBEAT", "LOCAL_POSITION_NED", "STATUSTEXT"} <= heard.get(robot_id, set()), heard
     served = [st for st in states if st.get("tick")]
     assert served and len(served[-1]["robots"]) == n, states[-3:]
     assert max(st["tick"] for st in served) >= steps // 2
