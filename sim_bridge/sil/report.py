@@ -231,9 +231,10 @@ def format_report(report: SilReport) -> str:
     s = report.summary
     mode = "lockstep" if s.get("mode") == "lockstep" else "real time"
     end = "settled" if s.get("settled") else str(s.get("end_reason"))
+    firmware = f", {s['firmware']} firmware" if s.get("firmware", "emulated") != "emulated" else ""
     lines = [
-        f"swarm-sil: {s.get('task')}, {s.get('n_robots')} robots, {s.get('link')}, {mode}, faults {s.get('faults')}, "
-        f"seed {s.get('seed')}",
+        f"swarm-sil: {s.get('task')}, {s.get('n_robots')} robots, {s.get('link')}, {mode}{firmware}, "
+        f"faults {s.get('faults')}, seed {s.get('seed')}",
         f"  D_T/n {_fmt(s.get('initial_discrepancy_per_robot'))} -> {_fmt(s.get('final_discrepancy_per_robot'))}   "
         f"collisions {s.get('collisions')}   steps {s.get('steps_to_end')} ({end}, {s.get('steps')} ticks run)   "
         f"wall {report.wall_s:.1f} s   bridge overruns {s.get('overruns', 0)}",

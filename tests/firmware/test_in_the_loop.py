@@ -28,6 +28,7 @@ from runtime.messages import SensorFrame, WheelCommand
 from runtime.recording_reader import read_recording
 from sim_bridge.sil.fitl.side import ExternalFirmware
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
+from sim_bridge.sil.report import format_report
 from sim_bridge.sil.fitl.physics_port import SENSE_ALIVE, Sense, Wheels, decode, encode_sense, encode_wheels
 from tests.support.keys import write_key_file
 
@@ -144,6 +145,8 @@ def test_swarm_sil_with_the_c_firmware_serves_the_live_view_the_gcs_records_mcap
     s = report.summary
     assert report.ok, report.crashed
     assert s["firmware"] == "external" and s["steps"] == steps
+    assert format_report(report).splitlines()[0].startswith("swarm-sil: dispersion, 3 robots, mavlink, real time, "
+                                                            "external firmware, faults none")
 
     for robot_id in range(1, n + 1):  # the ground station lists every robot, positions and the episode's end
         assert {"HEARTBEAT", "LOCAL_POSITION_NED", "STATUSTEXT"} <= heard.get(robot_id, set()), heard
