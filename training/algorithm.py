@@ -41,6 +41,15 @@ Departures from the thesis and its code (deliberate):
   gradient norm is reported in the step statistics either way.
 * :meth:`load_target_into_both` starts a fresh optimiser state by default (the optimiser's
   moments belong to the previous stage's trajectory); pass ``reset_optimizer=False`` to keep it.
+
+``step_per_action`` (off by default) is the learner step as the thesis' code ran it, not a
+departure: its TensorFlow graph had one loss and one SGD optimiser per action, and each learner
+step split the minibatch by the action taken and ran one optimiser step per action on that
+sub-batch's mean loss (up to five steps per learner step, each action's mean weighted equally
+whatever its count).  Here the Double-DQN targets and the TD errors for the priorities are
+computed once, before the first sub-step (the thesis' code recomputed each group's target after
+the previous group's step); ``target_copy_steps`` still counts learner steps (one per
+environment step), as the thesis' code counted environment steps.
 """
 
 from __future__ import annotations
@@ -90,6 +99,8 @@ class DQNConfig:
     sgd_momentum: float = 0.0
     adam_betas: tuple[float, float] = (0.9, 0.999)
     adam_eps: float = 1e-8
+    # True: one optimiser step per action on that action's sub-batch (the thesis' code, see above)
+    step_per_action: bool = False
     network: QNetworkConfig = field(default_factory=QNetworkConfig)
     n_step: int = 1  # rows are n-step transitions, bootstrapped with gamma ** n_step (thesis: 1)
 
@@ -208,32 +219,30 @@ class DoubleDQN:
             raise ContractError(f"batch next_obs has shape {tuple(next_obs.shape)}; obs has {tuple(obs.shape)}")
 
         z = self.compute_targets(reward, next_obs, terminated)  # [B]
-        q_all = self.online(obs)  # [B, A]
-        n_actions = q_all.shape[1]
-        if b and (int(action.min()) < 0 or int(action.max()) >= n_actions):
-            raise ContractError(f"batch actions must lie in [0, {n_actions}), got [{int(action.min())}, {int(action.max())}]")
-        q = q_all.gather(1, action[:, None]).squeeze(1)  # [B]
-        delta = z - q  # [B]
-        loss = (weights * delta.pow(2)).mean()  # eq. 5.25
         extra: dict[str, float] = {}
         labels = getattr(batch, "expert_action", None)
-        if margin_weight > 0.0 and labels is not None:
-            a_e = torch.as_tensor(np.asarray(labels), dtype=torch.int64).reshape(-1)  # [B], -1 = none
-            has = (a_e >= 0).to(q_all.dtype)  # [B]
-            a_e = a_e.clamp(min=0)
-            margins = torch.full_like(q_all, float(margin_m)).scatter(1, a_e[:, None], 0.0)  # [B, A]
-            q_e = q_all.gather(1, a_e[:, None]).squeeze(1)  # [B]
-            j_e = (q_all + margins).max(dim=1).values - q_e  # [B] >= 0
-            margin_loss = (weights * has * j_e).sum() / b
-            loss = loss + margin_weight * margin_loss
-            agree = ((q_all.argmax(dim=1) == a_e).to(q_all.dtype) * has).sum() / has.sum().clamp(min=1.0)
-            extra = {"margin_loss": float(margin_loss.detach()), "expert_agreement": float(agree)}
-
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        max_norm = self.config.grad_clip_norm if self.config.grad_clip_norm is not None else float("inf")
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), max_norm)
-        self.optimizer.step()
+        if self.config.step_per_action:
+            if margin_weight > 0.0 and labels is not None:
+                raise ConfigError("step_per_action has no large-margin (expert) loss; use the full-batch learner step")
+            loss, q, delta, grad_norm = self._steps_per_action(obs, action, z, weights)
+        else:
+            q_all = self.online(obs)  # [B, A]
+            self._check_actions(action, q_all.shape[1])
+            q = q_all.gather(1, action[:, None]).squeeze(1)  # [B]
+            delta = z - q  # [B]
+            loss = (weights * delta.pow(2)).mean()  # eq. 5.25
+            if margin_weight > 0.0 and labels is not None:
+                a_e = torch.as_tensor(np.asarray(labels), dtype=torch.int64).reshape(-1)  # [B], -1 = none
+                has = (a_e >= 0).to(q_all.dtype)  # [B]
+                a_e = a_e.clamp(min=0)
+                margins = torch.full_like(q_all, float(margin_m)).scatter(1, a_e[:, None], 0.0)  # [B, A]
+                q_e = q_all.gather(1, a_e[:, None]).squeeze(1)  # [B]
+                j_e = (q_all + margins).max(dim=1).values - q_e  # [B] >= 0
+                margin_loss = (weights * has * j_e).sum() / b
+                loss = loss + margin_weight * margin_loss
+                agree = ((q_all.argmax(dim=1) == a_e).to(q_all.dtype) * has).sum() / has.sum().clamp(min=1.0)
+                extra = {"margin_loss": float(margin_loss.detach()), "expert_agreement": float(agree)}
+            grad_norm = self._optimizer_step(loss)
 
         self.learner_steps += 1
         self.steps_since_copy += 1
@@ -254,6 +263,44 @@ class DoubleDQN:
             "target_copied": copied,
             **extra,
         }
+
+    def _optimizer_step(self, loss: torch.Tensor) -> torch.Tensor:
+        """Backward, optional clipping, one optimiser step; the gradient norm before clipping."""
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        max_norm = self.config.grad_clip_norm if self.config.grad_clip_norm is not None else float("inf")
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.online.parameters(), max_norm)
+        self.optimizer.step()
+        return grad_norm
+
+    @staticmethod
+    def _check_actions(action: torch.Tensor, n_actions: int) -> None:
+        if action.numel() and (int(action.min()) < 0 or int(action.max()) >= n_actions):
+            raise ContractError(f"batch actions must lie in [0, {n_actions}), got [{int(action.min())}, {int(action.max())}]")
+
+    def _steps_per_action(
+        self, obs: torch.Tensor, action: torch.Tensor, z: torch.Tensor, weights: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The thesis' code's learner step: one optimiser step per action on its own sub-batch.
+
+        Returns (mean of the sub-batch losses, Q(s, a) [B] and delta [B] before the first
+        sub-step, largest sub-step gradient norm).
+        """
+        with torch.no_grad():
+            q_all = self.online(obs)  # [B, A]  before any sub-step: the priorities' TD errors
+        self._check_actions(action, q_all.shape[1])
+        q = q_all.gather(1, action[:, None]).squeeze(1)  # [B]
+        delta = z - q  # [B]
+        losses, norms = [], []
+        for a in torch.unique(action).tolist():  # ascending action index, as the thesis' loop
+            rows = torch.nonzero(action == a).squeeze(1)  # [B_a]
+            q_a = self.online(obs[rows])[:, a]  # [B_a]  with the weights of the previous sub-step
+            loss_a = (weights[rows] * (z[rows] - q_a).pow(2)).mean()  # eq. 5.25 over the sub-batch
+            norms.append(self._optimizer_step(loss_a))
+            losses.append(loss_a.detach())
+        loss = torch.stack(losses).mean() if losses else torch.zeros(())
+        grad_norm = torch.stack(norms).max() if norms else torch.zeros(())
+        return loss, q.detach(), delta.detach(), grad_norm
 
     def sync_target(self) -> None:
         """Hard copy: target weights = online weights."""

@@ -29,7 +29,10 @@ def train_main(argv: list[str] | None = None) -> int:
                         help=f"the learner: {', '.join(ALGOS)} (default ddqn, the thesis'; ppo trains the presets in "
                              "training/presets/ppo/, one process, bit-reproducible per seed)")
     parser.add_argument("--task", help="dispersion, square_lattice, aggregation, chain (or a registered task)")
-    parser.add_argument("--preset", default=None, help="committed preset: paper or fast (default fast; with --algo ppo: ppo)")
+    parser.add_argument("--preset", default=None,
+                        help="committed preset: fast (default; with --algo ppo: ppo), paper (the thesis' recipe with "
+                             "its one documented departure, docs/paper_recipe.md), paper-raw (the thesis' recipe as "
+                             "printed; does not train in this twin), tiny")
     parser.add_argument("--config", type=Path, help="a TOML file with the shape of the presets (instead of --preset)")
     parser.add_argument("--seed", type=int, default=None, help="overrides the preset's seed")
     parser.add_argument("--expert", default=None, metavar="NAME",

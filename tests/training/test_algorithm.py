@@ -264,3 +264,40 @@ def test_double_dqn_with_prioritized_replay_learns_a_memory_task() -> None:
     greedy = learner.act(windows, 0.0, rng)
     accuracy = np.mean(greedy == np.where(cue > 0, 1, 2))
     assert accuracy >= 0.95, f"greedy accuracy {accuracy:.3f}"
+
+
+def test_step_per_action_takes_one_sgd_step_per_action_on_its_own_sub_batch_mean() -> None:
+    """The thesis' code's learner step: sub-batches by action, each its own SGD step on its mean loss."""
+    lr = 0.1
+    learner = DoubleDQN(DQNConfig(gamma=0.9, optimizer="sgd", learning_rate=lr, step_per_action=True),
+                        network=LastStepLinear())
+    with torch.no_grad():
+        learner.online.linear.weight.zero_()
+        learner.online.linear.bias.zero_()
+        learner.target.linear.weight.zero_()
+        learner.target.linear.bias.zero_()
+    obs = np.zeros((4, K, F))  # every input zero: Q = bias, and only the biases get a gradient
+    # actions 0, 0, 3, 3 and one action-1 row: three sub-batches; rewards = the targets (Q_hat = 0)
+    batch = make_batch(obs[[0, 1, 2, 3, 0]], [0, 0, 3, 3, 1], [2.0, 4.0, -1.0, -3.0, 5.0], obs[[0, 1, 2, 3, 0]],
+                       [False] * 5, [1.0, 0.5, 1.0, 1.0, 1.0])
+    stats = learner.update(batch)
+    # each action's bias: b <- b + lr * mean_j 2 w_j (z_j - b) over its own rows only (a full-batch
+    # mean would divide by 5 rows instead and move each bias 2.5x / 5x less)
+    expected = np.zeros(A)
+    expected[0] = lr * np.mean([2 * 1.0 * 2.0, 2 * 0.5 * 4.0])
+    expected[3] = lr * np.mean([2 * -1.0, 2 * -3.0])
+    expected[1] = lr * 2 * 5.0
+    np.testing.assert_allclose(learner.online.linear.bias.detach().numpy(), expected, rtol=1e-6)
+    np.testing.assert_allclose(stats["td_errors"], [2.0, 4.0, -1.0, -3.0, 5.0], rtol=1e-6)  # before any sub-step
+    assert stats["learner_steps"] == 1  # one learner step (C counts these), however many sub-steps
+
+
+def test_step_per_action_off_is_one_full_batch_step() -> None:
+    rng = np.random.default_rng(7)
+    batch = random_batch(rng)
+    a = DoubleDQN(DQNConfig(optimizer="sgd", learning_rate=0.05), seed=11)
+    b = DoubleDQN(DQNConfig(optimizer="sgd", learning_rate=0.05, step_per_action=True), seed=11)
+    a.update(batch)
+    b.update(batch)
+    differs = any(not torch.equal(p, q) for p, q in zip(a.online.parameters(), b.online.parameters()))
+    assert differs  # the two learner steps are different updates

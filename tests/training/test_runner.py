@@ -171,10 +171,11 @@ def test_presets_exist_for_every_task_and_load():
         for task in TASK_SIZES:
             cfg = load_preset(preset, task)
             assert cfg.task == task and cfg.stages
-    paper = load_preset("paper", "dispersion")
-    assert [(s.robots, s.episodes, s.steps_per_episode) for s in paper.stages] == [(3, 100, 200), (5, 70, 300), (7, 50, 400)]
-    assert paper.learner.batch_size == 2000 and paper.learner.optimizer == "sgd"
-    assert load_preset("paper", "chain").stages[2].learning_rate == 8e-4  # the table's 8e-3, read as a typo
+    raw = load_preset("paper-raw", "dispersion")  # the thesis' recipe as printed
+    assert [(s.robots, s.episodes, s.steps_per_episode) for s in raw.stages] == [(3, 100, 200), (5, 70, 300), (7, 50, 400)]
+    assert raw.learner.batch_size == 2000 and raw.learner.optimizer == "sgd" and raw.learner.target_copy_steps == 20
+    assert not raw.learner.step_per_action and raw.replay.capacity == 500_000
+    assert load_preset("paper-raw", "chain").stages[2].learning_rate == 8e-4  # the table's 8e-3, read as a typo
 
 
 def test_config_round_trips_through_a_mapping():
