@@ -46,8 +46,10 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-episodes", type=int, default=None, help="stop after this many episodes (checkpointed)")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
                         help="actor processes that play episodes while this process learns (default 0: one process, "
-                             "bit-reproducible); with workers a run is NOT bit-reproducible. With --ray: the number of "
-                             "Ray actors (default: the cluster's CPUs less one)")
+                             "bit-reproducible); with workers a run is NOT bit-reproducible, and so far it trains WORSE "
+                             "(fast presets, seeds 0-2: 4 of 6 dispersion/chain runs left a robot that drives away, 0 "
+                             "of 6 in one process): train policies you ship in one process (README). With --ray: the "
+                             "number of Ray actors (default: the cluster's CPUs less one)")
     parser.add_argument("--ray", nargs="?", const=True, default=None, metavar="ADDRESS",
                         help="run the actors on Ray: a local Ray without ADDRESS, else the cluster at ADDRESS "
                              "(HOST:PORT, ray://HOST:PORT or auto); needs the cluster extra")
