@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import random
 import resource
 import sys
 import tempfile
@@ -39,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.contract import CONTRACT_V1  # noqa: E402
 from runtime.errors import SwarmError  # noqa: E402
+from runtime.protocol import CAN_UDP_GROUP, bracket_host, interface_local_group, sil_radio_address  # noqa: E402
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil  # noqa: E402
 
 
@@ -71,7 +73,10 @@ def _neighbour_link(radio: str, link: str) -> str | None:
     if radio == "bridge":
         return None
     port = free_port_base(1) + 1
-    return f"mavlink:mcast:239.0.0.1:{port}" if link == "mavlink" else f"can:udp_multicast:239.74.163.3:{port}"
+    channel = random.getrandbits(32)  # a radio of its own, on this machine only (interface-local)
+    if link == "mavlink":
+        return sil_radio_address(port, interface_local_group(channel))
+    return f"can:udp_multicast:{bracket_host(interface_local_group(channel, CAN_UDP_GROUP))}:{port}"
 
 
 def _realtime(n: int, seconds: float, model: Path, link: str, radio: str) -> dict:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 from tests.support.logs import read_jsonl
+from tests.support.network import radio_address
 
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
 
@@ -14,11 +15,10 @@ def test_runtimes_on_a_shared_multicast_neighbour_link_hear_each_other_without_t
                                                                                          tmp_path):
     n = 3
     base = free_port_base(n)
-    radio_port = free_port_base(1) + 1
     used.ports += [base + k for k in range(1, n + 1)]
     logs = tmp_path / "logs"
     config = SilConfig(task="dispersion", n_robots=n, steps=10, model=varied_model, port_base=base,
-                       stop_when_settled=False, neighbour_link=f"mavlink:mcast:239.0.0.1:{radio_port}",
+                       stop_when_settled=False, neighbour_link=radio_address(),
                        work_dir=logs, keep_logs=True)
     report = run_sil(config)
     assert report.ok and report.summary["radio"]["relayed"] == 0

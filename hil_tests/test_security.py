@@ -31,6 +31,7 @@ from pathlib import Path
 
 import pytest
 
+from runtime.protocol import interface_local_group, sil_radio_address
 from tests.support.attacks import AttackWindow, format_figures, runtime_pid, udp_ports_of
 from tests.support.keys import write_key_file
 from tests.support.rig import firmware, observe_sensor_frames
@@ -69,11 +70,11 @@ def attacking():
 #: bridge's udpin port of the robot that sent it (port base + system id).
 REPLAY_ROGUE = _ROGUE_PROLOGUE + r"""
 group, port, port_base = sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
-radio = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+radio = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)  # the radio is an IPv6 interface-local group
 radio.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
 radio.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-radio.bind((group, port))
-radio.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, struct.pack("4s4s", socket.inet_aton(group), bytes(4)))
+radio.bind(("::", port))
+radio.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP, socket.inet_pton(socket.AF_INET6, group) + bytes(4))
 out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 attacking()
 while True:
@@ -199,7 +200,7 @@ def _attack_run(tmp_path: Path, processes, used, model: Path, n_robots: int, rog
     radio_port = None
     if neighbour_group is not None:
         radio_port = free_port_base(1) + 1
-        neighbour_link = f"mavlink:mcast:{neighbour_group}:{radio_port}"
+        neighbour_link = sil_radio_address(radio_port, neighbour_group)
     ready = tmp_path / "rogue.ready"
     window = AttackWindow(
         logs={k: logs / f"robot{k}.jsonl" for k in range(1, n_robots + 1)},
@@ -237,7 +238,7 @@ def _assert_robots_kept_their_frames(figures: dict) -> None:
 @pytest.mark.twin
 def test_attack1_a_keyless_rogue_replaying_heard_neighbour_states_to_the_bridge_takes_no_robot_away(
         varied_model, processes, used, tmp_path):
-    group = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
+    group = interface_local_group(random.getrandbits(32))  # the runtimes' radio, on this machine only
 
     def rogue(ready, base, radio_port):
         return [sys.executable, "-c", REPLAY_ROGUE, str(ready), group, str(radio_port), str(base)]

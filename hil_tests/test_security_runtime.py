@@ -34,13 +34,13 @@ from runtime.messages import NeighbourState, SensorFrame
 from tests.support.feeder import FrameFeeder
 from tests.support.keys import write_key_file
 from tests.support.logs import read_jsonl
-from tests.support.network import free_udp_port
+from tests.support.network import radio_address
 
 pytestmark = [pytest.mark.twin, pytest.mark.slow]
 
 ME, NEIGHBOUR = 3, 5
 FRAMES = 30
-ATTACK_FROM_FRAME = 8  # the rogue starts after this frame
+ATTACK_FROM_FRAME = 8  # the rogue attacks after this frame
 GENUINE_OFFSET = (0.3, 0.0)  # robot 5 stands 0.3 m from robot 3 ...
 SPOOF_OFFSET = (0.0, -0.6)  # ... the spoofer claims it is here (0.6 m away, where this policy acts otherwise)
 FAR_FUTURE_S = 4_294_967.0
@@ -53,7 +53,10 @@ from runtime.links import open_link
 from runtime.messages import NeighbourState
 mode, address, robot, dx, dy, ready = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), float(sys.argv[5]), Path(sys.argv[6])
 link = open_link(address, role="bridge")  # hears every state on the radio, speaks for anyone
-Path(ready).write_text("attacking")
+go = ready.with_suffix(".go")
+ready.write_text("ready")
+while not go.exists():  # started early (its start-up takes seconds on a loaded machine); attacks when told
+    time.sleep(0.01)
 while True:
     if mode == "future":
         link.send(NeighbourState(robot, 1, 4294967.0, (9.0, 9.0, 0.0), (0.1,) * 8))
@@ -85,7 +88,7 @@ class RunResult:
 
 def run_runtime(processes, tmp_path: Path, name: str, model: Path, *, rogue: str | None = None,
                 key: Path | None = None) -> RunResult:
-    radio = f"mavlink:mcast:239.0.0.1:{free_udp_port()}"
+    radio = radio_address()
     log = tmp_path / f"{name}.jsonl"
     ready = tmp_path / f"{name}.ready"
     with FrameFeeder(ME, frames=FRAMES, neighbour_link=radio, neighbour_id=NEIGHBOUR, neighbour_states=genuine_state,
@@ -99,11 +102,13 @@ def run_runtime(processes, tmp_path: Path, name: str, model: Path, *, rogue: str
         end = time.monotonic() + FRAMES * 0.2 + 40.0
         while fw.frames_sent < FRAMES and time.monotonic() < end:
             assert runtime.poll() is None, processes.output(name)
-            if rogue is not None and attacker is None and fw.frames_sent >= ATTACK_FROM_FRAME:
+            if rogue is not None and attacker is None:
                 attacker = processes.start([sys.executable, "-c", ROGUE, rogue, radio, str(NEIGHBOUR),
                                             str(SPOOF_OFFSET[0] - GENUINE_OFFSET[0]),
                                             str(SPOOF_OFFSET[1] - GENUINE_OFFSET[1]), str(ready)], f"{name}-rogue")
-            if attacker is not None and attack_from is None and ready.exists():
+            if (attacker is not None and attack_from is None and fw.frames_sent >= ATTACK_FROM_FRAME
+                    and ready.exists()):
+                ready.with_suffix(".go").write_text("attack")
                 attack_from = fw.frames_sent + 1  # the first frame the rogue can have raced
             time.sleep(0.02)
         assert fw.wait_done(5.0), "the firmware did not get to send every frame"

@@ -22,7 +22,8 @@ from runtime.cli_args import EXIT_DUPLICATE_ID, EXIT_INTERNAL, command, command_
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
-from runtime.protocol import CAN_UDP_GROUP, LINK_KINDS, MAVLINK_VELOCITY_FRAMES, SIL_HOST, SIL_PORT_BASE, sil_firmware_address
+from runtime.protocol import (CAN_UDP_GROUP, LINK_KINDS, MAVLINK_VELOCITY_FRAMES, SIL_HOST, SIL_PORT_BASE, sil_firmware_address,
+                              sil_radio_address)
 from runtime.rules import rule_names
 
 __all__ = ["main"]
@@ -40,15 +41,17 @@ link addresses (--firmware-link, --neighbour-link):
   mavlink:udpbcast:<bcast>:<port>  MAVLink 2, UDP broadcast on a subnet
                                    e.g. mavlink:udpbcast:192.168.1.255:14550
   mavlink:mcast:<group>:<port>     MAVLink 2, IP multicast (neighbour radio between runtimes)
-                                   e.g. mavlink:mcast:239.0.0.1:14550
+                                   e.g. {sil_radio_address(14550)} (this machine only)
+                                   or mavlink:mcast:239.0.0.1:14550 (the subnet: sign it)
   mavlink:tcp:<host>:<port>        MAVLink 2, TCP client (reconnects), e.g. ArduPilot SITL:
                                    mavlink:tcp:127.0.0.1:5760
   mavlink:tcpin:<host>:<port>      MAVLink 2, TCP server (every client that connects)
   mavlink:serial:<device>:<baud>   MAVLink 2 on a serial port (needs pyserial)
                                    e.g. mavlink:serial:/dev/ttyAMA0:115200
   can:socketcan:<ifname>           CAN on a SocketCAN interface, e.g. can:socketcan:can0
-  can:udp_multicast:<group>:<port> CAN frames over UDP multicast between processes/hosts
-                                   e.g. can:udp_multicast:{CAN_UDP_GROUP}:{SIL_PORT_BASE['can'] + 3} (the default for robot 3 with --link can)
+  can:udp_multicast:<group>:<port> CAN frames over UDP multicast between processes (IPv6 [group]:port)
+                                   e.g. {sil_firmware_address('can', 3, 'runtime')} (the default for robot 3 with --link can:
+                                   interface-local, this machine only); an IPv4 group (239.74.163.2) reaches the subnet
   can:virtual:<channel>            python-can virtual bus (one process only; tests)
                                    e.g. can:virtual:swarm
   memory:<channel>                 in-process channel (one process only; tests and tools)
@@ -56,7 +59,7 @@ link addresses (--firmware-link, --neighbour-link):
 
 defaults: without --firmware-link the runtime connects to a local SIL bridge:
   --link mavlink: mavlink:udpout:{SIL_HOST}:<port-base + robot id>   (port base {SIL_PORT_BASE['mavlink']})
-  --link can:     can:udp_multicast:{CAN_UDP_GROUP}:<port-base + robot id>   (port base {SIL_PORT_BASE['can']})
+  --link can:     can:udp_multicast:[{CAN_UDP_GROUP}]:<port-base + robot id>   (port base {SIL_PORT_BASE['can']})
   without --neighbour-link, NeighbourStates go over the firmware link and the bridge relays them.
 
 examples:
@@ -65,8 +68,9 @@ examples:
   {PROG} --robot-id 7 --model chain.onnx --firmware-link mavlink:serial:/dev/ttyAMA0:921600 \\
       --neighbour-link mavlink:mcast:239.0.0.1:14550 --signing-key swarm.key
 
-signing: a link on an address other machines can reach (anything but loopback, memory:
-and can:virtual) must be signed (--signing-key) unless --insecure is given (warned loudly).
+signing: a link on an address other machines can reach (anything but loopback, memory:,
+can:virtual and IPv6 interface-local groups ff?1::) must be signed (--signing-key) unless
+--insecure is given (warned loudly).
 
 model integrity: a model exported by swarm-export carries its own SHA-256 (checked on load);
 --model-sha256 pins the file's digest (swarm-export prints it); with --signing-key a model
@@ -160,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     setup_logging(args)
 
+    from runtime.links import check_address
     from runtime.links.locality import require_signing
     from runtime.keys import load_signing_key
     from runtime.loop import RobotRuntime, RuntimeConfig
@@ -182,13 +187,17 @@ def main(argv: list[str] | None = None) -> int:
         # the model first: a refused model must not leave a port bound, even briefly
         task = args.task or ("dispersion" if args.model is None else None)
         policy = open_policy(args.model, config.contract, task=task, expected_sha256=pinned, swarm_key=key)
+        # the forms first, then the signing rule, then open: a refused run touches no network
+        # (joining an IPv4 group alone sends a membership report onto the LAN)
+        for address in (firmware_address, neighbour_address):
+            if address is not None:
+                check_address(address)
+        require_signing([firmware_address, neighbour_address], signed=key is not None, insecure=args.insecure,
+                        key_option="--signing-key")
         frame = {"velocity_frame": args.mavlink_frame} if args.mavlink_frame is not None else {}
         links.append(_open(firmware_address, args.robot_id, "runtime", args.signing_key, **frame))
         if neighbour_address is not None:
             links.append(_open(neighbour_address, args.robot_id, "neighbour", args.signing_key))
-        # after opening: a link that cannot be opened is the more concrete problem; nothing was sent yet
-        require_signing([firmware_address, neighbour_address], signed=key is not None, insecure=args.insecure,
-                        key_option="--signing-key")
         if args.record is not None:
             from runtime.recording import RecordingLink, open_recorder, uses_can_fd
 

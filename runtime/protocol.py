@@ -15,10 +15,16 @@ Timing (contract v1 tau = 0.2 s comes from :mod:`runtime.contract`):
 Local SIL layout (what ``swarm-runtime`` connects to when given no ``--firmware-link``, and
 where ``swarm-sim`` listens): robot ``k``'s firmware link is UDP port ``port_base + k`` on
 :data:`SIL_HOST`; MAVLink as ``udpout`` (runtime) / ``udpin`` (bridge), CAN as one python-can
-``udp_multicast`` bus per robot on :data:`CAN_UDP_GROUP`.
+``udp_multicast`` bus per robot on :data:`CAN_UDP_GROUP`.  Every default address here stays on
+this machine: loopback, or an IPv6 *interface-local* multicast group (``ff?1::/16``, RFC 4291
+scope 1), which the kernel loops back to this host's sockets and never hands to a network card.
+An IPv4 group or a LAN address is used only when the user names one (then the signing rule of
+:mod:`runtime.links.locality` applies).
 """
 
 from __future__ import annotations
+
+import ipaddress
 
 from runtime.errors import ConfigError
 
@@ -31,6 +37,7 @@ __all__ = [
     "SIL_PORT_BASE",
     "CAN_UDP_GROUP",
     "CAN_UDP_PORT",
+    "SIL_RADIO_GROUP",
     "MAVLINK_PEER_REPIN_SILENCE_S",
     "MAVLINK_MAX_DATAGRAM_BYTES",
     "MAVLINK_MAX_FRAMES_PER_DATAGRAM",
@@ -62,6 +69,9 @@ __all__ = [
     "EARTH_RADIUS_M",
     "check_port_base",
     "sil_firmware_address",
+    "sil_radio_address",
+    "interface_local_group",
+    "bracket_host",
 ]
 
 #: The firmware stops its wheels when no WheelCommand arrived for this long.
@@ -77,10 +87,15 @@ LINK_KINDS = ("mavlink", "can")
 SIL_HOST = "127.0.0.1"
 #: Robot k's SIL firmware link uses UDP port base + k.
 SIL_PORT_BASE = {"mavlink": 14600, "can": 43200}
-#: python-can's IPv4 ``udp_multicast`` default group and port (the SIL bridge uses the group
-#: with one port per robot, so each robot has a bus of its own).
-CAN_UDP_GROUP = "239.74.163.2"
+#: The default group and port of ``can:udp_multicast`` (the SIL bridge uses the group with one
+#: port per robot, so each robot has a bus of its own).  IPv6 interface-local (``ff11::``: scope 1,
+#: transient): the processes of this host hear each other and no frame reaches a wire.  A LAN
+#: group (python-can's IPv4 default 239.74.163.2, TTL 1: the subnet) only when the user names it.
+CAN_UDP_GROUP = "ff11::239:74:163:2"
 CAN_UDP_PORT = 43113
+#: The interface-local group of a SIL neighbour radio (``mavlink:mcast``) that the runtimes of a
+#: run share when the bridge is not their radio (``swarm-sil --firmware c`` on CAN, tests, benchmarks).
+SIL_RADIO_GROUP = "ff11::239:0:0:0"
 
 # ---- MAVLink peers and parse limits (docs/protocol_mavlink.md sections 3 and 6) ----------------
 #: A ``udpin`` link pins its reply address to the first peer it heard.  Another address takes
@@ -209,5 +224,25 @@ def sil_firmware_address(kind: str, robot_id: int, side: str, *, port_base: int 
         raise ConfigError(f"--port-base {base} + robot id {robot_id} = port {port}; ports are 1..65535")
     if kind == "mavlink":
         mode = "udpout" if side == "runtime" else "udpin"
-        return f"mavlink:{mode}:{f'[{host}]' if ':' in host else host}:{port}"
-    return f"can:udp_multicast:{group}:{port}"
+        return f"mavlink:{mode}:{bracket_host(host)}:{port}"
+    return f"can:udp_multicast:{bracket_host(group)}:{port}"
+
+
+def sil_radio_address(port: int, group: str = SIL_RADIO_GROUP) -> str:
+    """The ``mavlink:mcast`` neighbour-radio address on ``group`` (default :data:`SIL_RADIO_GROUP`) and ``port``."""
+    return f"mavlink:mcast:{bracket_host(group)}:{port}"
+
+
+def interface_local_group(channel: int, base: str = SIL_RADIO_GROUP) -> str:
+    """The interface-local group ``channel`` (0 .. 2**32 - 1) places after ``base`` (channel 0: ``base``).
+
+    A run that must not hear another started beside it takes a channel of its own (a random one).
+    """
+    if not 0 <= channel < 2**32:
+        raise ConfigError(f"an interface-local group channel is 0..{2**32 - 1}; got {channel}")
+    return str(ipaddress.IPv6Address(int(ipaddress.IPv6Address(base)) + channel))
+
+
+def bracket_host(host: str) -> str:
+    """``host`` as it stands before ``:port`` in an address: an IPv6 address in brackets."""
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host

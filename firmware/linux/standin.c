@@ -4,7 +4,7 @@
  *                    [--fd] [--test-commands] [--log FILE] [--die-with-parent] [--quiet]
  *
  *   ADDRESS: mavlink:udpin:HOST:PORT (listen, as a robot's radio), mavlink:udpout:HOST:PORT,
- *            can:udp_multicast:GROUP:PORT (python-can's wire format; --fd for CAN FD frames)
+ *            can:udp_multicast:GROUP:PORT or [IPV6-GROUP]:PORT (python-can's wire format; --fd for CAN FD frames)
  *
  * Exit codes: 0 stopped by SIGTERM/SIGINT (wheels stopped and SHUTDOWN said first), 2 a refused argument (one
  * line "swarm-fw-standin: error: ..." on stderr), 1 an internal error.
@@ -254,7 +254,7 @@ static options_t parse(int argc, char **argv)
     }
     if (o.link == NULL) {
         usage_error("--link is required (mavlink:udpin:HOST:PORT, mavlink:udpout:HOST:PORT or "
-                    "can:udp_multicast:GROUP:PORT)");
+                    "can:udp_multicast:GROUP:PORT or [IPV6-GROUP]:PORT)");
     }
     return o;
 }

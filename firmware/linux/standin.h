@@ -22,7 +22,9 @@ typedef enum { LINK_MAVLINK_UDPIN, LINK_MAVLINK_UDPOUT, LINK_CAN_UDP } standin_l
 typedef struct {
     standin_link_kind_t kind;
     int fd;
-    struct sockaddr_in address;   /* udpin: where it listens; udpout: the peer; CAN: the group */
+    struct sockaddr_in address;   /* udpin: where it listens; udpout: the peer; CAN: an IPv4 group */
+    struct sockaddr_in6 group6;   /* CAN on an IPv6 group (the SIL default, interface-local ff11::) */
+    bool v6;                      /* CAN: the group is group6 */
     bool pinned;
     struct sockaddr_in peer;      /* udpin: where replies go */
     uint32_t peer_heard_ms;       /* the pinned peer's last frame fit to pin */

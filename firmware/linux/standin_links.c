@@ -4,8 +4,9 @@
  * learned only from a datagram holding a verified frame of this robot's runtime, and moved to
  * another address only after the pinned one sent no such frame for
  * SWARM_MAVLINK_PEER_REPIN_SILENCE_MS (docs/protocol_mavlink.md section 3).  udpout: a connected
- * socket to HOST:PORT.  CAN: join GROUP:PORT (one bus per robot in the SIL layout); every frame
- * on it is read, the firmware's acceptance rules pick.
+ * socket to HOST:PORT.  CAN: join GROUP:PORT or [IPV6-GROUP]:PORT (one bus per robot in the SIL
+ * layout, whose default group is IPv6 interface-local: it never leaves the host); every frame on
+ * it is read, the firmware's acceptance rules pick.
  */
 #define _DEFAULT_SOURCE /* sockets and multicast beside C99 */
 #include <arpa/inet.h>
@@ -41,9 +42,68 @@ static int parse_host_port(const char *text, struct sockaddr_in *addr)
     return inet_pton(AF_INET, host, &addr->sin_addr) == 1 ? 0 : -1;
 }
 
-int standin_link_open(standin_link_t *link, const char *address, char *error, size_t error_n)
+static void share_port(int fd)
 {
     int one = 1;
+    setsockopt(fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
+#ifdef SO_REUSEPORT
+    setsockopt(fd, SOL_SOCKET, SO_REUSEPORT, &one, sizeof one);
+#endif
+}
+
+/* can:udp_multicast:[GROUP]:PORT -- as python-can joins an IPv6 group: port shared, bound on
+ * every interface, the kernel's interface, loopback on, hop limit 1 */
+static int open_can_v6(standin_link_t *link, const char *address, char *error, size_t error_n)
+{
+    const char *open = address + 18, *close_ = strchr(open, ']');
+    char host[INET6_ADDRSTRLEN];
+    struct ipv6_mreq group;
+    struct sockaddr_in6 any;
+    int hops = 1, loop = 1;
+    long port;
+    char *end;
+    if (close_ == NULL || close_[1] != ':' || (size_t)(close_ - open - 1) >= sizeof host) {
+        snprintf(error, error_n, "%s: expected can:udp_multicast:[IPV6-GROUP]:PORT", address);
+        return -1;
+    }
+    memcpy(host, open + 1, (size_t)(close_ - open - 1));
+    host[close_ - open - 1] = 0;
+    port = strtol(close_ + 2, &end, 10);
+    memset(&link->group6, 0, sizeof link->group6);
+    link->group6.sin6_family = AF_INET6;
+    if (*end != 0 || port < 1 || port > 65535 || inet_pton(AF_INET6, host, &link->group6.sin6_addr) != 1) {
+        snprintf(error, error_n, "%s: expected can:udp_multicast:[IPV6-GROUP]:PORT", address);
+        return -1;
+    }
+    link->group6.sin6_port = htons((uint16_t)port);
+    link->kind = LINK_CAN_UDP;
+    link->v6 = true;
+    link->fd = socket(AF_INET6, SOCK_DGRAM, 0);
+    if (link->fd < 0) {
+        snprintf(error, error_n, "%s: socket: %s", address, strerror(errno));
+        return -1;
+    }
+    share_port(link->fd);
+    memset(&any, 0, sizeof any);
+    any.sin6_family = AF_INET6;
+    any.sin6_port = link->group6.sin6_port;
+    any.sin6_addr = in6addr_any;
+    group.ipv6mr_multiaddr = link->group6.sin6_addr;
+    group.ipv6mr_interface = 0;
+    if (bind(link->fd, (struct sockaddr *)&any, sizeof any) != 0 ||
+        setsockopt(link->fd, IPPROTO_IPV6, IPV6_JOIN_GROUP, &group, sizeof group) != 0 ||
+        setsockopt(link->fd, IPPROTO_IPV6, IPV6_MULTICAST_HOPS, &hops, sizeof hops) != 0 ||
+        setsockopt(link->fd, IPPROTO_IPV6, IPV6_MULTICAST_LOOP, &loop, sizeof loop) != 0) {
+        snprintf(error, error_n, "%s: cannot join the group: %s", address, strerror(errno));
+        close(link->fd);
+        link->fd = -1;
+        return -1;
+    }
+    return 0;
+}
+
+int standin_link_open(standin_link_t *link, const char *address, char *error, size_t error_n)
+{
     memset(link, 0, sizeof *link);
     link->fd = -1;
     if (strncmp(address, "mavlink:udpin:", 14) == 0 || strncmp(address, "mavlink:udpout:", 15) == 0) {
@@ -69,11 +129,14 @@ int standin_link_open(standin_link_t *link, const char *address, char *error, si
         return 0;
     }
     if (strncmp(address, "can:udp_multicast:", 18) == 0) {
+        if (address[18] == '[') {
+            return open_can_v6(link, address, error, error_n);
+        }
         struct ip_mreq group;
         struct sockaddr_in any;
         unsigned char ttl = 1, loop = 1;
         if (parse_host_port(address + 18, &link->address) != 0) {
-            snprintf(error, error_n, "%s: expected can:udp_multicast:GROUP:PORT (IPv4)", address);
+            snprintf(error, error_n, "%s: expected can:udp_multicast:GROUP:PORT or [IPV6-GROUP]:PORT", address);
             return -1;
         }
         link->kind = LINK_CAN_UDP;
@@ -83,10 +146,7 @@ int standin_link_open(standin_link_t *link, const char *address, char *error, si
             return -1;
         }
         /* as python-can does: the port shared, bound on every interface, loopback on, TTL 1 */
-        setsockopt(link->fd, SOL_SOCKET, SO_REUSEADDR, &one, sizeof one);
-#ifdef SO_REUSEPORT
-        setsockopt(link->fd, SOL_SOCKET, SO_REUSEPORT, &one, sizeof one);
-#endif
+        share_port(link->fd);
         memset(&any, 0, sizeof any);
         any.sin_family = AF_INET;
         any.sin_port = link->address.sin_port;
@@ -208,5 +268,11 @@ bool standin_link_can_send(standin_t *s, uint32_t can_id, const uint8_t *data, u
         return true;
     }
     n = can_udp_pack(buf, sizeof buf, can_id, data, len, fd, standin_monotonic_s());
-    return n > 0 && sendto(link->fd, buf, n, 0, (struct sockaddr *)&link->address, sizeof link->address) == (ssize_t)n;
+    if (n == 0) {
+        return false;
+    }
+    if (link->v6) {
+        return sendto(link->fd, buf, n, 0, (struct sockaddr *)&link->group6, sizeof link->group6) == (ssize_t)n;
+    }
+    return sendto(link->fd, buf, n, 0, (struct sockaddr *)&link->address, sizeof link->address) == (ssize_t)n;
 }

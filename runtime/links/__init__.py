@@ -3,7 +3,8 @@
 Address forms (scheme, then the transport's own part)::
 
     can:virtual:swarm                     python-can virtual bus "swarm" (one process, tests)
-    can:udp_multicast:239.74.163.2:43113  python-can udp_multicast between processes/hosts
+    can:udp_multicast:[ff11::239:74:163:2]:43113  python-can udp_multicast between processes (this host only)
+    can:udp_multicast:239.74.163.2:43113  the same on an IPv4 group: every host on the subnet
     can:socketcan:can0                    a real CAN interface on the robot
     mavlink:udpin:0.0.0.0:14553           MAVLink 2 listening on a UDP port
     mavlink:udpout:127.0.0.1:14553        MAVLink 2 sending to a UDP peer
@@ -42,6 +43,7 @@ __all__ = [
     "RejectedFrame",
     "TRANSPORTS",
     "open_link",
+    "check_address",
     "link_class",
     "register_transport",
 ]
@@ -71,10 +73,11 @@ def link_class(scheme: str) -> type[Link]:
     return getattr(importlib.import_module(module_name), class_name)
 
 
-def open_link(address: str, **options: Any) -> Link:
-    """Open a link from an address such as ``"mavlink:udpin:0.0.0.0:14553"``.
+def check_address(address: str) -> None:
+    """Raise what :func:`open_link` would for an unknown scheme or a malformed address, opening nothing.
 
-    ``options`` go to the transport (e.g. ``robot_id=3``, ``signing_key=b"..."``).
+    A command checks every address this way, then whether it may use them (signing), then opens them:
+    a refused run touches no network (joining an IPv4 group alone sends a membership report).
     """
     scheme, sep, rest = address.partition(":")
     if not sep or not rest:
@@ -82,4 +85,13 @@ def open_link(address: str, **options: Any) -> Link:
         raise UnknownNameError(
             f"link address {address!r} must look like 'scheme:transport-address' with scheme one of: {known}"
         )
-    return link_class(scheme)(address, **options)
+    link_class(scheme).check_address(address)
+
+
+def open_link(address: str, **options: Any) -> Link:
+    """Open a link from an address such as ``"mavlink:udpin:0.0.0.0:14553"``.
+
+    ``options`` go to the transport (e.g. ``robot_id=3``, ``signing_key=b"..."``).
+    """
+    check_address(address)  # the scheme and the form; the transport then opens it
+    return link_class(address.partition(":")[0])(address, **options)

@@ -94,6 +94,10 @@ class Link:
     #: Address scheme this transport registers under (``"can"``, ``"mavlink"``).
     scheme: str = ""
 
+    @classmethod
+    def check_address(cls, address: str) -> None:
+        """Raise what opening ``address`` would for its form alone (a malformed address), opening nothing."""
+
     def __init__(self, address: str = "", *, accept: Callable[[Record], bool] | None = None) -> None:
         self.address = address
         self.stats = LinkStats()

@@ -3,8 +3,9 @@
 Addresses::
 
     can:virtual:<channel>                      python-can virtual bus (one process; tests)
-    can:udp_multicast[:<group>[:<port>]]       between processes/hosts; default 239.74.163.2:43113
-    can:udp_multicast:[ff15::1]:43113          IPv6 group (brackets when a port follows)
+    can:udp_multicast[:<group>[:<port>]]       between processes; default [ff11::239:74:163:2]:43113
+    can:udp_multicast:[ff11::1]:43113          IPv6 group (brackets when a port follows)
+    can:udp_multicast:239.74.163.2:43113       IPv4 group: reaches every machine on the subnet
     can:socketcan:<ifname>                     a real interface (can0, vcan0)
     can:<interface>[:<channel>]                any other python-can interface (pcan, slcan, ...)
 
@@ -34,14 +35,16 @@ timeout) is retried ``send_retries`` times with exponential sleeps from
 raised, which the base counts as dropped.  An interface that went away (``ENETDOWN``,
 ``ENODEV``, a closed socket) raises :class:`LinkError`.
 
-Departures from python-can defaults: the udp_multicast default group is python-can's
-IPv4 group (its own default is IPv6, often unavailable in containers); own echoes of
-udp_multicast (which loops multicast back to the sender) are dropped by role.
+Departures from python-can defaults: the udp_multicast default group is
+:data:`~runtime.protocol.CAN_UDP_GROUP`, IPv6 interface-local (``ff11::``), which never leaves
+this machine (python-can's own defaults, IPv6 ff15:: and IPv4 239.74.163.2, reach other
+machines); own echoes of udp_multicast (which loops multicast back to the sender) are dropped by role.
 """
 
 from __future__ import annotations
 
 import errno
+import ipaddress
 import logging
 import threading
 import time
@@ -193,6 +196,12 @@ def _parse_udp(address: str, rest: str) -> CanAddress:
         group, port_text = rest.split(":")
     elif rest:
         group = rest  # a bare IPv6 group (several colons) or an IPv4 group
+        try:
+            ipaddress.ip_address(group)
+        except ValueError:
+            if ":" in group:  # e.g. ff11::1:43201, an IPv6 group and a port without the brackets
+                raise LinkError(f"{address}: an IPv6 group with a port is written [group]:port, "
+                                f"e.g. can:udp_multicast:[{CAN_UDP_GROUP}]:{CAN_UDP_PORT}") from None
     port = CAN_UDP_PORT
     if port_text:
         if not port_text.isdigit() or not 1 <= int(port_text) <= 65535:
@@ -239,6 +248,10 @@ class CanLink(Link):
     """A :class:`Link` over a python-can bus; see the module docstring for the design."""
 
     scheme = "can"
+
+    @classmethod
+    def check_address(cls, address: str) -> None:
+        parse_can_address(address)
 
     def __init__(self, address: str, *, accept: Callable[[Record], bool] | None = None, **options: Any) -> None:
         super().__init__(address, accept=accept)

@@ -8,11 +8,12 @@ send on it or hear it:
 * ``mavlink:udpin|udpout|udpbcast|mcast|tcp|tcpin:<host>:<port>`` whose host is a loopback address
   (127.0.0.0/8, ``::1``, ``localhost``) -- a ``udpin`` (or ``tcpin``) on ``0.0.0.0`` listens on
   every interface and is *not* local;
-* ``can:udp_multicast:<group>`` whose group is IPv6 interface-local (``ff?1::/16``), the one
-  multicast scope that never leaves the host.
+* ``can:udp_multicast:<group>`` and ``mavlink:mcast:<group>:<port>`` whose group is IPv6
+  interface-local (``ff?1::/16``), the one multicast scope that never leaves the host (the
+  SIL defaults, :data:`runtime.protocol.CAN_UDP_GROUP` and :data:`~runtime.protocol.SIL_RADIO_GROUP`).
 
-Everything else is not: a LAN or radio address, any IPv4 multicast group (python-can sends
-with TTL 1, so the SIL default group 239.74.163.2 reaches the local subnet), a serial port
+Everything else is not: a LAN or radio address, any IPv4 multicast group (sent with TTL 1,
+so a group such as python-can's 239.74.163.2 reaches the local subnet), a serial port
 (it may be a telemetry radio), a SocketCAN or other CAN interface (a bus other devices share).
 
 :func:`require_signing` is the rule: links on a non-local address need a signing key,
@@ -77,6 +78,8 @@ def is_local_address(address: str) -> bool:
         return kind == "udp_multicast" and _is_interface_local_group(_udp_multicast_group(target))
     if scheme == "mavlink" and kind in _MAVLINK_UDP_KINDS:
         host, sep, _port = target.rpartition(":")
+        if kind == "mcast" and _is_interface_local_group(host):
+            return bool(sep)
         return bool(sep) and _is_loopback_host(host)
     return False
 

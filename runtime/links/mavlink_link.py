@@ -5,7 +5,8 @@ Address forms (``open_link(address, robot_id=3, role="runtime", signing_key=key)
     mavlink:udpin:<host>:<port>            bind and listen; replies go to the pinned peer
     mavlink:udpout:<host>:<port>           send to host:port; only host:port is heard (connected)
     mavlink:udpbcast:<broadcast addr>:<port>  broadcast to the subnet, listen on the port
-    mavlink:mcast:<group>:<port>           IP multicast (loopback on, port shared by processes)
+    mavlink:mcast:<group>:<port>           IP multicast (loopback on, port shared by processes);
+                                           [ff11::239:0:0:1]:<port>: interface-local, never leaves the host
     mavlink:tcp:<host>:<port>              TCP client; reconnects when the server goes away
     mavlink:tcpin:<host>:<port>            TCP server; every client that connects is served
     mavlink:serial:<device>:<baud>         serial port (needs ``pip install pyserial``)
@@ -24,8 +25,8 @@ makes a ``udpin`` bridge link answer only that robot's runtime),
 ``replay_guard`` (the signing replay state, a :class:`~runtime.links.mavlink_signing.ReplayGuard`;
 default: the one every link of this process shares, so a frame accepted on one link is a
 replay on all of them; give each simulated device its own when several share a process),
-``interface`` (multicast: the IPv4 address of the interface to use, default: the kernel's
-choice), ``velocity_frame`` (the coordinate_frame of the WheelCommands this end sends:
+``interface`` (multicast: for an IPv4 group the address of the interface to use, for an IPv6
+group its name or index; default: the kernel's choice), ``velocity_frame`` (the coordinate_frame of the WheelCommands this end sends:
 ``body_ned`` (default), ``body_frd`` or ``local_ned``; see
 :mod:`~runtime.links.mavlink_velocity`), ``contract``, ``accept`` (receive filter, as every link).
 
@@ -187,6 +188,11 @@ class MavlinkLink(Link):
     :class:`~runtime.links.mavlink_udp.PeerPin` choosing it; :attr:`peer_identity` and
     :attr:`peer_moves_refused` read it), :attr:`local_address` (the bound UDP address).
     """
+
+    @classmethod
+    def check_address(cls, address: str) -> None:
+        parse_mavlink_address(address)
+
 
     scheme = "mavlink"
 

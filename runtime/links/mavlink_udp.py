@@ -8,7 +8,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import ipaddress
 import logging
 import socket
 import struct
@@ -25,6 +27,9 @@ log = logging.getLogger(__name__)
 
 #: pauses between tries when the kernel's send buffer is full (then the send is given up: LinkBusy)
 _SEND_BACKOFF_S = (0.001, 0.002, 0.004)
+#: Linux's IPV6_MULTICAST_ALL (<linux/in6.h>; not in every Python's socket module): 0 = a socket
+#: hears only the groups it joined itself
+_IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)
 
 
 def send_datagram(sock: socket.socket, data: bytes, peer: tuple[Any, ...], *, connected: bool, name: str,
@@ -100,24 +105,54 @@ def open_udp_socket(kind: str, host: str, port: int, *, interface: str | None, n
 
 def _join_group(sock: socket.socket, family: int, sockaddr: tuple[Any, ...], port: int, interface: str | None,
                 name: str) -> None:
-    if family != socket.AF_INET:
-        raise LinkError(f"{name}: multicast needs an IPv4 group address")
+    """Join ``sockaddr``'s group on ``port``: loopback on (processes on one host hear each other), TTL / hop limit 1.
+
+    ``interface``: IPv4, the address of the interface to use; IPv6, its name or index (default:
+    the kernel's choice).  An interface-local IPv6 group (``ff?1::``) never leaves the host.
+    """
+    group_text = sockaddr[0]
+    if not ipaddress.ip_address(group_text).is_multicast:
+        raise LinkError(f"{name}: {group_text} is not a multicast group (IPv4 224.0.0.0/4, IPv6 ff00::/8)")
     _share_port(sock)
-    group = socket.inet_aton(sockaddr[0])
+    if family == socket.AF_INET6:
+        _join_group_v6(sock, group_text, port, interface, name)
+        return
+    group = socket.inet_aton(group_text)
     iface = socket.inet_aton(interface or "0.0.0.0")
     try:
-        _bind(sock, (sockaddr[0], port), name)  # only this group's datagrams (Linux, BSD)
+        _bind(sock, (group_text, port), name)  # only this group's datagrams (Linux, BSD)
     except LinkError:
         _bind(sock, ("", port), name)
     try:
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, struct.pack("4s4s", group, iface))
     except OSError as exc:
         reason = exc.strerror or exc
-        raise LinkError(f"{name}: cannot join multicast group {sockaddr[0]}: {reason}") from None
+        raise LinkError(f"{name}: cannot join multicast group {group_text}: {reason}") from None
     sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)  # processes on one host hear each other
     sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
     if interface:
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, iface)
+
+
+def _join_group_v6(sock: socket.socket, group: str, port: int, interface: str | None, name: str) -> None:
+    try:
+        index = 0 if not interface else int(interface) if interface.isdigit() else socket.if_nametoindex(interface)
+    except OSError:
+        raise LinkError(f"{name}: no network interface {interface!r} (ip link lists them)") from None
+    # binding to the group itself needs a scope id for interface-local groups: bind the port, and
+    # (Linux) hear only the groups this socket joined, not every group another socket of the host joined
+    _bind(sock, ("::", port), name)
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.IPPROTO_IPV6, _IPV6_MULTICAST_ALL, 0)
+    try:
+        sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP,
+                        socket.inet_pton(socket.AF_INET6, group) + struct.pack("@I", index))
+    except OSError as exc:
+        raise LinkError(f"{name}: cannot join multicast group {group}: {exc.strerror or exc}") from None
+    sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_LOOP, 1)
+    sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 1)
+    if index:
+        sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_IF, index)
 
 
 def _resolve(host: str, port: int, name: str) -> tuple[int, tuple[Any, ...]]:

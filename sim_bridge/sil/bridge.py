@@ -47,6 +47,7 @@ from runtime.errors import ConfigError
 from runtime.messages import NeighbourState, Record, RobotStatus, WheelCommand
 from sim_bridge.sil.config import BridgeConfig, LinkPlan, link_plan
 from sim_bridge.sil.firmware import CommandSnap
+from sim_bridge.sil.layout_claim import LayoutClaim
 from sim_bridge.sil.radio import Radio
 from sim_bridge.sil.summary import EpisodeRecord, TickReport, write_summary
 from sim_bridge.sil.views.observe import BridgeObservers
@@ -146,12 +147,14 @@ class Bridge:
         self._wall_s = self._join_s = 0.0
         self._end_reason: str | None = None
         self._heartbeat_seq = 0
+        self._claim: LayoutClaim | None = None  # the layout's ports, held while open (sim_bridge.sil.layout_claim)
 
     # ---- lifetime ------------------------------------------------------------------------------
     def open(self) -> "Bridge":
         cfg = self.config
-        self.env = SwarmEnv(cfg.env_config(), self.contract)
+        self._claim = LayoutClaim(self.plan, cfg.n_robots)  # no other run on these ports, or a one-line refusal
         try:
+            self.env = SwarmEnv(cfg.env_config(), self.contract)
             self.env.reset(seed=cfg.env_seed)
             self.side.open(self)
         except BaseException:
@@ -169,6 +172,9 @@ class Bridge:
             with contextlib.suppress(Exception):
                 self.env.close()
             self.env = None
+        if self._claim is not None:
+            self._claim.close()
+            self._claim = None
 
     def __enter__(self) -> "Bridge":
         return self.open()

@@ -5,7 +5,8 @@ a port in use, a model built for another contract, unsigned links on addresses o
 machines reach without ``--insecure``, ...) is one line on stderr and exit code 2, before
 any process starts or any port stays bound.  ``swarm-sil`` gives its own processes
 ``--insecure`` when it has no key (they are its own SIL layout) and warns once when that
-layout reaches beyond this machine (the CAN buses' multicast group, a neighbour link).  A run that fails after it
+layout reaches beyond this machine (a LAN CAN group or a neighbour link the user named; every
+default stays on it).  A run that fails after it
 started (a crashed process, the wall-clock limit) exits 1; Ctrl-C / SIGTERM stop every
 process and exit 130 / 143.
 """
@@ -56,11 +57,12 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
                    help="the swarm key for every link: MAVLink 2 signing or CAN authentication; refuse unsigned, "
                         "forged, replayed frames")
     p.add_argument("--link", default="mavlink", metavar="LINK",
-                   help="mavlink (UDP, default), can (one udp_multicast bus per robot) or a CAN address "
-                        "template with {id}, e.g. can:socketcan:vcan{id}")
+                   help="mavlink (UDP on 127.0.0.1, default), can (one udp_multicast bus per robot on an IPv6 "
+                        "interface-local group: this machine only) or a CAN address template with {id}, e.g. "
+                        "can:socketcan:vcan{id} or a LAN group can:udp_multicast:239.74.163.2:432{id:02d}")
     p.add_argument("--port-base", type=int, default=None, metavar="P",
-                   help="robot k's firmware link uses port P + k (default: mavlink %d, can %d)"
-                        % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
+                   help="robot k's firmware link uses port P + k (default: mavlink %d, can %d); "
+                        "two runs on one machine need different bases" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
     p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
     p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
@@ -274,7 +276,8 @@ def _sil_parser() -> argparse.ArgumentParser:
     p.add_argument("--restart", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
                    help="fault injection: start the robot's runtime again at that tick")
     p.add_argument("--neighbour-link", metavar="ADDR", default=None,
-                   help="runtimes broadcast neighbour states on this shared link (e.g. mavlink:mcast:239.0.0.1:14550) "
+                   help="runtimes broadcast neighbour states on this shared link (e.g. "
+                        "mavlink:mcast:[ff11::239:0:0:0]:14550, this machine only) "
                         "instead of through the bridge's radio; real time, no message faults")
     p.add_argument("--insecure", action="store_true",
                    help="allow the bridge's unsigned links on an address other machines can reach (--listen; loud warning)")

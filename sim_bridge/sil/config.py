@@ -8,6 +8,7 @@ to both sides of every robot's link.
 from __future__ import annotations
 
 import errno
+import re
 import socket
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,7 +19,7 @@ import numpy as np
 from runtime.contract import CONTRACT_V1
 from runtime.errors import ConfigError
 from runtime.messages import MAX_ROBOT_ID
-from runtime.protocol import CAN_UDP_GROUP, FIRMWARE_TIMEOUT_S, HEARTBEAT_PERIOD_S, SIL_HOST, SIL_PORT_BASE, check_port_base, sil_firmware_address
+from runtime.protocol import CAN_UDP_GROUP, FIRMWARE_TIMEOUT_S, HEARTBEAT_PERIOD_S, SIL_HOST, SIL_PORT_BASE, bracket_host, check_port_base, sil_firmware_address
 from sim_bridge.world.env import EnvConfig, evaluation_seed
 from sim_bridge.world.episode import SETTLE_DISTANCE_M, SETTLE_TICKS, evaluation_env_config
 from sim_bridge.world.faults import FaultProfile, load_fault_profile
@@ -31,8 +32,10 @@ if TYPE_CHECKING:
 __all__ = ["BridgeConfig", "LinkPlan", "SilConfig", "link_plan", "check_listen_host", "free_port_base",
            "WILDCARD_HOSTS"]
 
+#: A robot id placeholder in a CAN link template: ``{id}``, or with a format spec (``{id:02d}``).
+_ID_FIELD = re.compile(r"\{id(?::[^{}]*)?\}")
 #: Listen addresses meaning "every interface of this machine" (a runtime here reaches them on loopback).
-WILDCARD_HOSTS = {"0.0.0.0": "127.0.0.1", "::": "::1"}
+WILDCARD_HOSTS = {"0.0.0.0": SIL_HOST, "::": "::1"}
 
 
 def check_listen_host(host: str) -> str:
@@ -121,7 +124,7 @@ class LinkPlan:
         if self.kind == "template":
             return f"{self.template} (one bus per robot)"
         if self.kind == "can":
-            return f"can:udp_multicast:{self.group}:{self.port_base + 1}.. (one bus per robot)"
+            return f"can:udp_multicast:{bracket_host(self.group)}:{self.port_base + 1}.. (one bus per robot)"
         return f"mavlink udp {self.listen_host}:{self.port_base + 1}.."
 
 
@@ -139,11 +142,12 @@ def link_plan(link: str, port_base: int | None = None, n_robots: int = 1, listen
         if text == "mavlink" and listen_host != SIL_HOST:
             return LinkPlan(text, check_port_base(base, n_robots), listen_host=check_listen_host(listen_host))
         return LinkPlan(text, check_port_base(base, n_robots))
-    if text.startswith("can:") and "{id}" in text:
+    if text.startswith("can:") and _ID_FIELD.search(text):
         try:
             text.format(id=1)
         except (KeyError, IndexError, ValueError):
-            raise ConfigError(f"link template {text!r} may only contain the placeholder {{id}}") from None
+            raise ConfigError(f"link template {text!r} may only contain the placeholder {{id}} "
+                              "(with a format, e.g. {id:02d})") from None
         return LinkPlan("template", None, template=text)
     raise ConfigError(
         f"unknown link {link!r}; valid: mavlink, can, or a CAN address template with {{id}} "
@@ -261,7 +265,7 @@ class SilConfig:
     step count).  ``work_dir``: where logs go (None: a temporary folder, removed unless
     ``keep_logs``).  ``answer_timeout_s``: lockstep, the bridge's wait for each robot's
     answers; runtimes get a lockstep timeout above twice it.  ``neighbour_link``: runtimes
-    broadcast their NeighbourStates on this shared link (e.g. ``mavlink:mcast:239.0.0.1:14550``)
+    broadcast their NeighbourStates on this shared link (e.g. ``mavlink:mcast:[ff11::239:0:0:0]:14550``)
     instead of through the bridge's radio (real time, no message faults).  ``runtime_log``:
     runtimes write their per-tick JSONL (the latency figures come from it).
     """

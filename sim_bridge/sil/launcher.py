@@ -9,7 +9,8 @@ Before any process starts, :func:`preflight` refuses (one-line :class:`SwarmErro
 a robot count the task or the twin cannot use, an unknown task or fault profile, a link
 the machine lacks (each robot's bus or port is opened once and closed), a UDP port in
 use, a model that does not load or whose contract differs from this runtime's, a
-signing key on a link that cannot sign, an output folder that does not exist.
+signing key on a link that cannot sign, an output folder that does not exist, a layout
+(``--port-base``) another run on this machine holds (:mod:`sim_bridge.sil.layout_claim`).
 
 No orphans (see :mod:`sim_bridge.sil.processes`): every child leads its own process group
 and dies with ``swarm-sil``; stopping is SIGTERM (the runtime sends its firmware a stop, the
@@ -44,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from runtime.cli_args import EXIT_REFUSED
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_write_text, check_output_path
@@ -51,6 +53,7 @@ from runtime.links import LinkError, open_link
 from runtime.protocol import SIL_HOST
 from sim_bridge.sil.config import BridgeConfig, LinkPlan, SilConfig, free_port_base
 from sim_bridge.sil.fitl.c_firmware import CFirmware
+from sim_bridge.sil.layout_claim import LayoutClaim
 from sim_bridge.sil.processes import GRACE_S, Child, ChildProcesses
 from sim_bridge.sil.views import bridge_view_argv
 from sim_bridge.sil.report import (
@@ -124,8 +127,18 @@ def preflight(config: SilConfig, contract: Contract = CONTRACT_V1) -> _Checked:
     return _Checked(config, bridge, plan, model, key)
 
 
+def _refusal(bridge: Child) -> str | None:
+    """The bridge's one-line refusal (it exited with EXIT_REFUSED), without its ``swarm-sim: error:`` prefix."""
+    if bridge.proc.returncode != EXIT_REFUSED:
+        return None
+    prefix = "swarm-sim: error: "
+    lines = [line for line in bridge.tail().split(" | ") if line.startswith(prefix)]
+    return lines[-1][len(prefix):] if lines else None
+
+
 def _probe_links(plan: LinkPlan, n: int) -> None:
     """Open (and close) what the bridge will open, so a missing link or a busy port fails now."""
+    LayoutClaim(plan, n).close()  # another run's layout: refused in one line naming --port-base
     if plan.scheme == "mavlink":
         family = socket.AF_INET6 if ":" in plan.listen_host else socket.AF_INET
         for port in plan.ports(n):
@@ -312,6 +325,9 @@ class SilRun:
                     if line.get("event") == "ready":
                         return
             if self._bridge.proc.poll() is not None:
+                refusal = _refusal(self._bridge)
+                if refusal is not None:  # e.g. another run took the layout since the preflight: its one line
+                    raise ConfigError(refusal)
                 raise SilError(f"the bridge exited with code {self._bridge.proc.returncode} before it was ready: "
                                f"{self._bridge.tail()}")
             time.sleep(_POLL_S)

@@ -16,10 +16,11 @@ from pathlib import Path
 import pytest
 
 from runtime.contract import CONTRACT_V1
+from runtime.protocol import CAN_UDP_GROUP
 from tests.support.firmware import standin_argv
 from tests.support.keys import write_key_file
 from tests.support.logs import read_jsonl
-from tests.support.network import free_udp_port
+from tests.support.network import ANY_INTERFACE, free_udp_port
 from tests.support.policies import make_test_model
 
 pytestmark = pytest.mark.slow
@@ -52,7 +53,7 @@ def _links(kind: str) -> tuple[str, str]:
     port = free_udp_port()
     if kind == "mavlink":
         return f"mavlink:udpin:127.0.0.1:{port}", f"mavlink:udpout:127.0.0.1:{port}"
-    bus = f"can:udp_multicast:239.74.163.2:{port}"
+    bus = f"can:udp_multicast:[{CAN_UDP_GROUP}]:{free_udp_port(ANY_INTERFACE)}"  # interface-local: on this host
     return bus, bus
 
 
@@ -117,7 +118,7 @@ def test_a_can_fd_runtime_endpoint_and_the_c_firmware_understand_each_other(stan
     from runtime.messages import Heartbeat, Role, SensorFrame, WheelCommand
 
     key = write_key_file(tmp_path / "swarm.key") if signed else None
-    bus = f"can:udp_multicast:239.74.163.2:{free_udp_port()}"
+    bus = f"can:udp_multicast:[{CAN_UDP_GROUP}]:{free_udp_port(ANY_INTERFACE)}"
     fw_log = tmp_path / "fw.jsonl"
     robot = processes.start(standin_argv(standin_program, ROBOT, bus, key_file=key, fd=True, log=fw_log), "robot")
     options = {"robot_id": ROBOT, "role": "runtime", "fd": True, **({"signing_key_file": key} if key else {})}

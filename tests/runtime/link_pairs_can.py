@@ -89,7 +89,7 @@ def _virtual(fd: bool, signed: bool = False) -> Callable[[], CanLinkPair]:
 
 
 def _udp_multicast(signed: bool = False) -> Callable[[], CanLinkPair]:
-    return lambda: make_pair(f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port(ANY_INTERFACE)}", False,
+    return lambda: make_pair(f"can:udp_multicast:[{CAN_UDP_GROUP}]:{free_udp_port(ANY_INTERFACE)}", False,
                              os.urandom(32) if signed else None)
 
 

@@ -4,7 +4,9 @@
   between parallel runs), firmware ``udpout`` to it.
 * ``mavlink-udp-signed``: the same with MAVLink 2 signing on both ends.
 * ``mavlink-mcast``: firmware and runtime of robot 3 plus ``neighbour`` (the runtime of
-  robot 4) on one multicast group over the loopback interface.
+  robot 4) on one IPv6 interface-local group (``ff11::``: it never leaves the host), a group
+  and port of its own; ``mavlink-mcast-ipv4-lo``: the same on an IPv4 group, sent over the
+  loopback interface (``interface="127.0.0.1"``), so that path stays on the host too.
 * ``mavlink-tcp`` (and ``-signed``): the firmware listens (``tcpin`` on an ephemeral port, as
   ArduPilot SITL does), the runtime connects (``tcp``); one byte stream each way.
 
@@ -34,8 +36,9 @@ from runtime.links.mavlink_codec import MavlinkCodec
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig
 from runtime.links.mavlink_link import MavlinkLink
 from runtime.messages import Heartbeat, Role
+from runtime.protocol import interface_local_group, sil_radio_address
 from tests.runtime.link_pairs import LinkPair
-from tests.support.network import free_udp_port
+from tests.support.network import ANY_INTERFACE, free_udp_port
 
 ROBOT = 3
 NEIGHBOUR = 4
@@ -59,7 +62,7 @@ def corrupt_heartbeat(key: bytes | None, bit: int = 3) -> bytes:
 
 def _injector(target: tuple[Any, ...], key: bytes | None) -> Callable[[], None]:
     def inject() -> None:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        with socket.socket(socket.AF_INET6 if ":" in target[0] else socket.AF_INET, socket.SOCK_DGRAM) as raw:
             if target[0].startswith("239."):
                 raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
             raw.sendto(corrupt_heartbeat(key), target)
@@ -111,14 +114,16 @@ def make_udp_pair(key: bytes | None) -> MavlinkLinkPair:
     )
 
 
-def make_mcast_pair(key: bytes | None = None) -> MavlinkLinkPair:
-    group = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
-    port = free_udp_port()
-    address = f"mavlink:mcast:{group}:{port}"
+def make_mcast_pair(key: bytes | None = None, *, ipv4_on_loopback: bool = False) -> MavlinkLinkPair:
+    if ipv4_on_loopback:
+        group, port, interface = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}", free_udp_port(), "127.0.0.1"
+    else:
+        group, port, interface = interface_local_group(random.getrandbits(32)), free_udp_port(ANY_INTERFACE), None
+    address = sil_radio_address(port, group)
     links: list[MavlinkLink] = []
     try:
         for robot, role in ((ROBOT, "firmware"), (ROBOT, "runtime"), (NEIGHBOUR, "runtime")):
-            links.append(open_link(address, robot_id=robot, role=role, signing_key=key, interface="127.0.0.1",
+            links.append(open_link(address, robot_id=robot, role=role, signing_key=key, interface=interface,
                                    replay_guard=ReplayGuard()))
     except BaseException:
         for link in links:
@@ -169,6 +174,7 @@ PAIRS: dict[str, Callable[[], LinkPair]] = {
     "mavlink-udp-signed": lambda: make_udp_pair(TEST_KEY),
     "mavlink-mcast": lambda: make_mcast_pair(None),
     "mavlink-mcast-signed": lambda: make_mcast_pair(TEST_KEY),
+    "mavlink-mcast-ipv4-lo": lambda: make_mcast_pair(None, ipv4_on_loopback=True),
     "mavlink-tcp": lambda: make_tcp_pair(None),
     "mavlink-tcp-signed": lambda: make_tcp_pair(TEST_KEY),
 }

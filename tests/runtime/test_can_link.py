@@ -50,6 +50,7 @@ def test_addresses_map_to_python_can_interfaces() -> None:
     v6 = parse_can_address("can:udp_multicast:[ff15::1]:5001")
     assert (v6.channel, v6.kwargs["port"]) == ("ff15::1", 5001)
     assert parse_can_address("can:udp_multicast:ff15::7").channel == "ff15::7"
+    assert parse_can_address("can:udp_multicast:239.0.0.1").channel == "239.0.0.1"  # a LAN group, when named
     assert parse_can_address("can:slcan:/dev/ttyACM0@115200").channel == "/dev/ttyACM0@115200"
 
 
@@ -61,6 +62,7 @@ def test_addresses_map_to_python_can_interfaces() -> None:
         ("can:udp_multicast:239.0.0.1:70000", "UDP port must be 1..65535"),
         ("can:udp_multicast:10.0.0.1", "cannot join multicast group 10.0.0.1"),
         ("can:socketcan:nosuchcan9", "can:socketcan:nosuchcan9: "),
+        ("can:udp_multicast:ff11::1:45000", "an IPv6 group with a port is written [group]:port"),
     ],
 )
 def test_opening_failures_are_one_line_link_errors(address, words) -> None:
@@ -99,7 +101,7 @@ def test_firmware_rejects_wheel_commands_from_another_robots_runtime(links) -> N
 
 
 def test_a_runtime_ignores_other_robots_firmware_and_its_own_echo(links) -> None:
-    address = f"can:udp_multicast:{CAN_UDP_GROUP}:{free_udp_port(ANY_INTERFACE)}"  # multicast loops frames back
+    address = f"can:udp_multicast:[{CAN_UDP_GROUP}]:{free_udp_port(ANY_INTERFACE)}"  # multicast loops frames back
     runtime = links(address, robot_id=3, role="runtime")
     other_firmware = links(address, robot_id=5, role="firmware")
     other_firmware.send(SensorFrame(5, 1, 0.5, (0.1,) * 8, (0.0, 0.0, 0.0)))
@@ -172,10 +174,10 @@ def test_an_interface_that_went_down_raises_link_error(links) -> None:
 # ---- receive robustness -----------------------------------------------------------------------
 def test_stray_datagrams_on_the_multicast_port_are_counted_and_reception_goes_on(links) -> None:
     port = free_udp_port(ANY_INTERFACE)
-    address = f"can:udp_multicast:{CAN_UDP_GROUP}:{port}"
+    address = f"can:udp_multicast:[{CAN_UDP_GROUP}]:{port}"
     runtime = links(address, robot_id=3, role="runtime")
     firmware = links(address, robot_id=3, role="firmware")
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stray:
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as stray:
         stray.sendto(b"\x00not msgpack\xff", (CAN_UDP_GROUP, port))
     time.sleep(0.05)
     firmware.send(SENSOR)

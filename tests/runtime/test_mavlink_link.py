@@ -38,10 +38,11 @@ from runtime.links.mavlink_framer import parse_message
 from runtime.links.mavlink_signing import ReplayGuard, SigningConfig
 from runtime.links.mavlink_link import ADDRESS_FORMS, parse_mavlink_address
 from runtime.messages import Heartbeat, MessageError, NeighbourState, Role, RobotStatus, SensorFrame, WheelCommand
-from runtime.protocol import MAVLINK_PEER_REPIN_SILENCE_S
+from runtime.links.locality import is_local_address
+from runtime.protocol import MAVLINK_PEER_REPIN_SILENCE_S, interface_local_group, sil_radio_address
 from tests.runtime.link_pairs_mavlink import make_udp_pair
 from tests.support.fakes import FakeClock
-from tests.support.network import free_udp_port
+from tests.support.network import ANY_INTERFACE, free_udp_port
 from tests.support.wire import build_mavlink_frame, split_mavlink_frames
 
 ROBOT = 3
@@ -268,10 +269,17 @@ def test_neighbour_states_round_trip_over_udp() -> None:
         listener.close()
 
 
-def test_multicast_links_hear_each_other_but_not_themselves() -> None:
-    address = f"mavlink:mcast:239.255.{os.getpid() % 250 + 1}.77:{free_udp_port()}"
-    a = open_link(address, robot_id=ROBOT, role="neighbour", interface="127.0.0.1")
-    b = open_link(address, robot_id=4, role="neighbour", interface="127.0.0.1")
+@pytest.mark.parametrize("group, interface", [
+    (None, None),  # the SIL radio's IPv6 interface-local group: never leaves the host
+    ("239.255.{}.77", "127.0.0.1"),  # an IPv4 group, sent over the loopback interface
+], ids=["ipv6-interface-local", "ipv4-on-loopback"])
+def test_multicast_links_hear_each_other_but_not_themselves(group, interface) -> None:
+    if group is None:
+        address = sil_radio_address(free_udp_port(ANY_INTERFACE), interface_local_group(os.getpid()))
+    else:
+        address = f"mavlink:mcast:{group.format(os.getpid() % 250 + 1)}:{free_udp_port()}"
+    a = open_link(address, robot_id=ROBOT, role="neighbour", interface=interface)
+    b = open_link(address, robot_id=4, role="neighbour", interface=interface)
     try:
         a.send(NeighbourState(ROBOT, 1, 1.0, (1.0, 2.0, 3.0), (0.1,) * 8))
         assert b.recv(2.0) == NeighbourState(ROBOT, 1, 1.0, (1.0, 2.0, 3.0), (0.1,) * 8)
@@ -282,6 +290,21 @@ def test_multicast_links_hear_each_other_but_not_themselves() -> None:
     finally:
         a.close()
         b.close()
+
+
+def test_an_interface_local_group_hears_only_its_own_group_and_names_a_bad_one() -> None:
+    port = free_udp_port(ANY_INTERFACE)
+    mine = open_link(sil_radio_address(port, interface_local_group(1)), robot_id=ROBOT, role="neighbour")
+    other = open_link(sil_radio_address(port, interface_local_group(2)), robot_id=4, role="neighbour")
+    try:
+        other.send(NeighbourState(4, 2, 1.0, (-1.0, 0.5, 0.0), (INF,) * 8))
+        assert mine.recv(0.3) is None  # same port, another group: another radio
+    finally:
+        mine.close()
+        other.close()
+    with pytest.raises(LinkError, match="::1 is not a multicast group"):
+        open_link(f"mavlink:mcast:[::1]:{port}", robot_id=ROBOT, role="neighbour")
+    assert is_local_address(sil_radio_address(port)) and not is_local_address(f"mavlink:mcast:[ff15::1]:{port}")
 
 
 def test_broadcast_links_hear_each_other() -> None:

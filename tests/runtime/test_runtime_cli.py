@@ -43,7 +43,7 @@ def foreign_contract_model(policy_model, tmp_path) -> Path:
 
 def test_default_links_point_at_the_local_sil_bridge():
     assert sil_firmware_address("mavlink", 3, "runtime") == "mavlink:udpout:127.0.0.1:14603"
-    assert sil_firmware_address("can", 250, "runtime") == "can:udp_multicast:239.74.163.2:43450"
+    assert sil_firmware_address("can", 250, "runtime") == "can:udp_multicast:[ff11::239:74:163:2]:43450"
     assert sil_firmware_address("mavlink", 7, "runtime", port_base=20000) == "mavlink:udpout:127.0.0.1:20007"
 
 

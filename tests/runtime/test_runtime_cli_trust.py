@@ -16,7 +16,7 @@ from runtime.cli import main
 from runtime.cli_args import EXIT_DUPLICATE_ID
 from runtime.messages import Heartbeat, Role
 from tests.support.feeder import FrameFeeder
-from tests.support.network import free_udp_port
+from tests.support.network import ANY_INTERFACE, free_udp_port
 
 ROBOT = 3
 
@@ -37,7 +37,8 @@ def test_an_unsigned_link_other_machines_reach_is_refused_without_insecure(polic
 
 
 def test_insecure_runs_a_non_loopback_neighbour_link_with_a_loud_warning(policy_model, capsys):
-    radio = f"mavlink:mcast:239.0.0.1:{free_udp_port()}"
+    # listening on every interface is reachable from other machines; with no peer it sends nothing
+    radio = f"mavlink:udpin:0.0.0.0:{free_udp_port(ANY_INTERFACE)}"
     with FrameFeeder(ROBOT, frames=10) as fw:
         code = main(["--robot-id", "3", "--model", str(policy_model), "--port-base", str(fw.port_base),
                      "--neighbour-link", radio, "--insecure", "--max-ticks", "2", "-q"])

@@ -158,12 +158,16 @@ def _jam(group: str, port: int, robot: int, done: dict[str, int], authenticated:
     datagram = pack_message(can.Message(arbitration_id=first, is_extended_id=True, data=forged))
     need = codec.body_length(codec.MsgType.SENSOR_FRAME) + (_AUTH_TRAILER if authenticated else 0)
     last_index = -(-need // _FRAME_BYTES) - 1
-    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    family = socket.AF_INET6 if ":" in group else socket.AF_INET  # the SIL's group is IPv6 interface-local
+    rx = socket.socket(family, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     rx.bind(("", port))
-    rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + struct.pack("@I", 0))
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    if family == socket.AF_INET6:
+        rx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP, socket.inet_pton(family, group) + struct.pack("@I", 0))
+    else:
+        rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(group) + struct.pack("@I", 0))
+    tx = socket.socket(family, socket.SOCK_DGRAM)
     in_transfer = hit = False
     while True:
         message = msgpack.unpackb(rx.recv(2048), raw=False)

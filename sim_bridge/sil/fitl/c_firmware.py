@@ -13,7 +13,8 @@ and the bridge as ``swarm-sim --firmware external`` (:class:`sim_bridge.sil.fitl
 * the radio: on MAVLink the twin's, through the physics port (the firmware hands over what its
   runtime broadcasts and sends on what the radio delivers), so the fault profile's message
   faults apply as with the emulated firmware; on CAN the runtimes hear each other on a neighbour
-  link of their own (an IPv4 multicast group on a free port unless ``neighbour_link`` names one);
+  link of their own (an interface-local IPv6 group of the run's own on a free port, which never
+  leaves this machine, unless ``neighbour_link`` names one);
 * the views (``--live-view``, ``--mcap``, ``--gcs``) are the bridge's, as with the emulated
   firmware; ``--record`` records each robot's link at its runtime (the bridge is on none).
 
@@ -32,13 +33,11 @@ from pathlib import Path
 from typing import Any
 
 from runtime.errors import ConfigError
-from runtime.protocol import SIL_HOST
+from runtime.protocol import SIL_HOST, interface_local_group, sil_radio_address
 from sim_bridge.sil.config import LinkPlan, SilConfig, free_port_base
 
 __all__ = ["CFirmware", "standin_argv"]
 
-#: the neighbour group the runtimes of a C-firmware run share (administratively scoped, TTL 1)
-_NEIGHBOUR_GROUP = "239.255.74.{}"
 
 
 class CFirmware:
@@ -58,8 +57,8 @@ class CFirmware:
             raise ConfigError(f"--firmware c runs on --link mavlink or can (the stand-in robot's links); "
                               f"got {config.link}")
         if config.neighbour_link is None and config.link != "mavlink":
-            group = _NEIGHBOUR_GROUP.format(random.randint(1, 254))
-            config = dataclasses.replace(config, neighbour_link=f"mavlink:mcast:{group}:{free_port_base(1) + 1}")
+            group = interface_local_group(random.getrandbits(32))  # a radio of the run's own, on this machine
+            config = dataclasses.replace(config, neighbour_link=sil_radio_address(free_port_base(1) + 1, group))
         return config
 
     def bridge_argv(self, config: SilConfig, plan: LinkPlan) -> list[str]:

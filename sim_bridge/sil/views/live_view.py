@@ -33,6 +33,7 @@ from urllib.parse import parse_qs, urlsplit
 
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError
+from runtime.protocol import SIL_HOST
 from sim_bridge.sil.views.observe import RobotEvent, TickSnapshot
 from sim_bridge.world.top_view import neighbour_links
 
@@ -41,7 +42,7 @@ __all__ = ["LiveView", "parse_live_view_address", "LIVE_VIEW_HOST"]
 log = logging.getLogger(__name__)
 
 #: where the live view listens when ``--live-view`` names only a port
-LIVE_VIEW_HOST = "127.0.0.1"
+LIVE_VIEW_HOST = SIL_HOST
 #: events the page lists (the newest)
 _EVENTS_SHOWN = 30
 #: a browser that stalls a request longer than this loses its connection (its thread ends)
