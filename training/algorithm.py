@@ -194,12 +194,16 @@ class DoubleDQN:
         discount = self.config.gamma if self.config.n_step == 1 else self.config.gamma**self.config.n_step
         return reward + discount * not_done * next_q
 
-    def update(self, batch: TransitionBatch, *, margin_weight: float = 0.0, margin_m: float = 0.8) -> dict[str, Any]:
+    def update(self, batch: TransitionBatch, *, margin_weight: float = 0.0, margin_m: float = 0.8,
+               td_weight: float = 1.0, margin_obs: np.ndarray | None = None) -> dict[str, Any]:
         """One learner step on ``batch``; returns statistics and the TD errors for the priorities.
 
         ``margin_weight`` > 0 adds DQfD's large-margin loss (margin ``margin_m``) on the rows whose
         ``batch.expert_action`` is >= 0 (see the module docstring); the statistics then also hold
         ``margin_loss`` and ``expert_agreement`` (share of labelled rows whose argmax is a_E).
+        ``td_weight`` scales the TD loss (0: behaviour cloning by the margin loss alone).
+        ``margin_obs`` [B, K, F]: the windows the margin loss scores instead of ``batch.obs`` (e.g.
+        with the previous-action features scrambled, :func:`training.imitation.scramble_previous_action`).
 
         Keys: ``td_errors`` (np.ndarray [B], z - Q before the step), ``loss``, ``mean_abs_td``,
         ``mean_q`` (Q(s, a) before the step), ``mean_target``, ``grad_norm`` (before clipping),
@@ -231,10 +235,14 @@ class DoubleDQN:
             q = q_all.gather(1, action[:, None]).squeeze(1)  # [B]
             delta = z - q  # [B]
             loss = (weights * delta.pow(2)).mean()  # eq. 5.25
+            if td_weight != 1.0:
+                loss = td_weight * loss
             if margin_weight > 0.0 and labels is not None:
                 a_e = torch.as_tensor(np.asarray(labels), dtype=torch.int64).reshape(-1)  # [B], -1 = none
                 has = (a_e >= 0).to(q_all.dtype)  # [B]
                 a_e = a_e.clamp(min=0)
+                if margin_obs is not None:  # another forward pass: the TD loss keeps the true windows
+                    q_all = self.online(self._as_tensor(margin_obs, "margin_obs"))  # [B, A]
                 margins = torch.full_like(q_all, float(margin_m)).scatter(1, a_e[:, None], 0.0)  # [B, A]
                 q_e = q_all.gather(1, a_e[:, None]).squeeze(1)  # [B]
                 j_e = (q_all + margins).max(dim=1).values - q_e  # [B] >= 0

@@ -235,7 +235,8 @@ def eval_main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--model", required=True,
                         help="model.pt (swarm-train), model.onnx (swarm-export), a C export folder (swarm-export "
-                             "--target c99) or a rule: rule:dispersion, rule:chain, ...")
+                             "--target c99), a rule: rule:dispersion, rule:chain, ..., or a centralised expert "
+                             "(reads the twin's ground truth; a bar, not deployable): global:dispersion, global:chain, ...")
     parser.add_argument("--task", default=None, help="task to evaluate (default: the model's own)")
     parser.add_argument("--json", type=Path, default=None, help="write every cell and every test here")
     parser.add_argument("--figure", type=Path, default=None, help="write the comparison figure (PNG) here")

@@ -7,7 +7,7 @@ The recipe (DAgger, Ross et al. 2011, with the losses of DQfD, Hester et al. 201
         every tick, every robot: a_E = expert(ground truth)       # the label
                                  a   = a_E with prob mix_k, else argmax Q(window)   # who drives
         (window, a, r, window', terminated, a_E) -> prioritized replay
-        updates: L = L_TD (Double DQN, n-step if set) + margin_weight * L_E
+        updates: L = dagger_td_weight * L_TD (Double DQN, n-step if set) + margin_weight * L_E
     then the preset's RL stages, from the imitation's network (online = target)
         Boltzmann exploration on Q as usual; labels stored while rl_margin_weight > 0
         updates: L = L_TD + rl_margin_weight * L_E
@@ -17,6 +17,13 @@ The recipe (DAgger, Ross et al. 2011, with the losses of DQfD, Hester et al. 201
 margin ``m``, and the TD loss keeps the Q-values on the task's reward scale, so the RL stages go
 on from a network whose values mean something (behaviour cloning's logits would not).  The student
 only ever sees its own contract window; the expert sees what it sees (:mod:`training.experts`).
+
+Copycat.  The window holds the robot's previous action (contract v1), and an expert's actions
+run in streaks, so "do what I did last tick" predicts the label well while the expert drives --
+and once the student drives, it repeats its own actions: it spins or drives off (de Haan et al.
+2019, causal confusion in imitation).  ``scramble_previous_action`` p: L_E scores a copy of the
+batch in which a share p of the rows carry a random previous action in every step of the window,
+so the label cannot be read off it; the TD loss keeps the true windows.
 
 Departures from DAgger and DQfD (deliberate): the expert labels every state the student visits for
 free (the twin is there), so no separate demonstration set is kept and no data set is aggregated
@@ -32,7 +39,7 @@ import numpy as np
 
 from runtime.errors import ConfigError
 
-__all__ = ["ExpertConfig", "linear_schedule", "mix_actions"]
+__all__ = ["ExpertConfig", "linear_schedule", "mix_actions", "scramble_previous_action"]
 
 
 @dataclass(frozen=True)
@@ -52,6 +59,9 @@ class ExpertConfig:
     # ---- DQfD losses ----
     margin_m: float = 0.8  # m of L_E (DQfD: 0.8)
     margin_weight: float = 1.0  # lambda of L_E in the imitation phase
+    dagger_td_weight: float = 1.0  # weight of L_TD in the imitation phase (0: behaviour cloning by L_E alone)
+    # share of rows whose previous-action features L_E sees replaced by a random action's (0: none)
+    scramble_previous_action: float = 0.0
     rl_margin_weight: float = 0.0  # lambda of L_E in the RL stages: 0 = plain DDQN fine-tuning
 
     def __post_init__(self) -> None:
@@ -69,10 +79,10 @@ class ExpertConfig:
             raise ConfigError(f"expert dagger_robots must all be >= 2; got {list(self.dagger_robots)}")
         if any(not f > 0.0 for f in self.dagger_spread_factors):
             raise ConfigError(f"expert dagger_spread_factors must all be > 0; got {list(self.dagger_spread_factors)}")
-        for name in ("mix_start", "mix_end"):
+        for name in ("mix_start", "mix_end", "scramble_previous_action"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ConfigError(f"expert {name} must be in [0, 1]; got {getattr(self, name)}")
-        for name in ("margin_m", "margin_weight", "rl_margin_weight", "dagger_learning_rate"):
+        for name in ("margin_m", "margin_weight", "rl_margin_weight", "dagger_learning_rate", "dagger_td_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
                 raise ConfigError(f"expert {name} must be a finite number >= 0; got {value!r}")
@@ -102,3 +112,17 @@ def mix_actions(expert: np.ndarray, student: np.ndarray, mix: float, rng: np.ran
     """
     take = rng.random(expert.shape[0]) < mix
     return np.where(take, expert, student).astype(np.int64)
+
+
+def scramble_previous_action(obs: np.ndarray, share: float, rng: np.random.Generator, prev_slice: slice) -> np.ndarray:
+    """A copy of windows [B, K, F] whose rows (a share ``share``) carry a random previous action.
+
+    The same random one-hot goes into every step of a chosen row's window.
+    """
+    out = np.array(obs, dtype=np.float32, copy=True)
+    b, n_actions = out.shape[0], prev_slice.stop - prev_slice.start
+    rows = np.flatnonzero(rng.random(b) < share)
+    if rows.size:
+        one_hot = np.eye(n_actions, dtype=np.float32)[rng.integers(n_actions, size=rows.size)]  # [r, A]
+        out[rows, :, prev_slice] = one_hot[:, None, :]
+    return out

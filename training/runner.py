@@ -78,7 +78,7 @@ from training.algorithm import DoubleDQN
 from training.config import TrainConfig, check_known_keys, config_from_mapping, config_to_dict
 from training.provenance import source_commit
 from training.exploration import linear_temperature
-from training.imitation import mix_actions
+from training.imitation import mix_actions, scramble_previous_action
 from training.nstep import NStepFolder
 from training.replay import PrioritizedReplay, linear_beta, read_replay_file
 from training.shaping import shaping_terms
@@ -189,6 +189,7 @@ class Trainer:
         # the imitation phase's own stream (a third child: the first two are as without an expert)
         self.expert_rng = np.random.default_rng(root.spawn(1)[0])
         self.imitation_done = 0  # imitation episodes played (stage 0 of metrics.csv)
+        self._prev_slice = contract.feature_slices()["previous_action"]
         self.metrics: list[EpisodeMetrics] = []
         self.next_stage = 0
         self.next_episode = 0
@@ -282,7 +283,8 @@ class Trainer:
         )
 
     def _play(self, env: SwarmEnv, seed: int, max_steps: int, *, act, beta_at, updates_per_step: int,
-              margin_weight: float, row: dict, started: float, log_agreement: bool = False) -> EpisodeMetrics:
+              margin_weight: float, row: dict, started: float, log_agreement: bool = False,
+              td_weight: float = 1.0) -> EpisodeMetrics:
         """One episode: act, store every live robot's transition, learn; the metrics row.
 
         ``act(q [n, A], labels [n] or None)`` chooses the actions; labels are the expert's, asked
@@ -325,7 +327,11 @@ class Trainer:
                 for _ in range(updates_per_step):
                     batch = self.replay.sample(batch_size, beta)
                     if margin_weight > 0.0:
-                        stats = self.algo.update(batch, margin_weight=margin_weight, margin_m=cfg.expert.margin_m)
+                        share = cfg.expert.scramble_previous_action
+                        margin_obs = (scramble_previous_action(batch.obs, share, self.expert_rng, self._prev_slice)
+                                      if share > 0.0 else None)
+                        stats = self.algo.update(batch, margin_weight=margin_weight, margin_m=cfg.expert.margin_m,
+                                                 td_weight=td_weight, margin_obs=margin_obs)
                     else:
                         stats = self.algo.update(batch)
                     self.replay.update_priorities(batch.indices, stats["td_errors"])
@@ -377,7 +383,7 @@ class Trainer:
                 act=lambda q, labels: mix_actions(labels, q.argmax(axis=1), mix, self.expert_rng),  # student: greedy
                 beta_at=lambda t: linear_beta((k + t / ex.dagger_steps) / ex.dagger_episodes,
                                               cfg.replay.beta_start, cfg.replay.beta_end),
-                updates_per_step=ex.dagger_updates_per_step, margin_weight=ex.margin_weight,
+                updates_per_step=ex.dagger_updates_per_step, margin_weight=ex.margin_weight, td_weight=ex.dagger_td_weight,
                 row=dict(stage=0, episode=k + 1, robots=robots, temperature=0.0, fault_profile=profile),
                 started=started, log_agreement=True,
             )

@@ -114,3 +114,19 @@ def test_dagger_mix_is_annealed_and_draws_once_per_robot():
     assert 0.2 < np.mean(mix_actions(expert, student, 0.3, rng) == 1) < 0.4
     with pytest.raises(ConfigError, match="mix_end must be in"):
         ExpertConfig(mix_end=1.5)
+
+
+def test_scrambling_replaces_the_previous_action_of_the_chosen_rows_only():
+    from training.imitation import scramble_previous_action
+
+    prev = CONTRACT_V1.feature_slices()["previous_action"]
+    obs = np.zeros((400, K, F), dtype=np.float32)
+    obs[:, :, prev.start] = 1.0  # every row: previous action 0 (stop) in every step
+    obs[:, :, 0] = 0.25  # other features
+    out = scramble_previous_action(obs, 0.5, np.random.default_rng(0), prev)
+    assert obs[:, :, prev.start].min() == 1.0  # the input is not changed
+    np.testing.assert_array_equal(out[:, :, :prev.start], obs[:, :, :prev.start])
+    assert np.all(out[:, :, prev].sum(axis=2) == 1.0)  # still one-hot
+    changed = np.any(out != obs, axis=(1, 2))
+    assert 0.3 < changed.mean() < 0.5  # half the rows drawn, 4 in 5 of those land on another action
+    assert np.all(out[changed][:, :1, prev] == out[changed][:, 1:, prev])  # the same action in every step
