@@ -52,6 +52,7 @@ class ExpertConfig:
     dagger_robots: tuple[int, ...] = ()  # swarm size of episode k: cycled; () = the first stage's
     dagger_steps: int = 250
     dagger_spread_factors: tuple[float, ...] = ()  # drawn per episode; () = the task's own start
+    dagger_fault_profiles: tuple[str, ...] = ()  # drawn per episode; () = the runner's fault_profiles
     mix_start: float = 1.0  # probability a robot executes the expert's action, first episode
     mix_end: float = 0.0  # ... last episode (the student drives alone)
     dagger_learning_rate: float = 1e-3
@@ -67,6 +68,7 @@ class ExpertConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "dagger_robots", tuple(int(r) for r in self.dagger_robots))
         object.__setattr__(self, "dagger_spread_factors", tuple(float(f) for f in self.dagger_spread_factors))
+        object.__setattr__(self, "dagger_fault_profiles", tuple(str(f) for f in self.dagger_fault_profiles))
         for name in ("dagger_episodes",):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:

@@ -374,7 +374,7 @@ class Trainer:
                 return done_here
             k = self.imitation_done
             robots, mix = ex.robots(k, default_robots), ex.mix(k)
-            profiles, spreads = cfg.runner.fault_profiles, ex.dagger_spread_factors
+            profiles, spreads = ex.dagger_fault_profiles or cfg.runner.fault_profiles, ex.dagger_spread_factors
             profile = profiles[int(self.expert_rng.integers(len(profiles)))] if len(profiles) > 1 else profiles[0]
             spread = spreads[int(self.expert_rng.integers(len(spreads)))] if spreads else None
             env = self._imitation_env(robots, profile, spread)

@@ -162,3 +162,12 @@ def test_an_expert_seeded_run_is_reproducible_per_seed_and_records_its_phases(tm
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
     rows = (tmp_path / "a" / "metrics.csv").read_text().splitlines()[1:]
     assert [r.split(",")[:3] for r in rows] == [["0", "1", "3"], ["0", "2", "4"], ["1", "1", "3"]]
+
+
+@pytest.mark.parametrize("task", ["dispersion", "chain"])
+def test_the_expert_presets_load_with_an_expert_of_their_task(task):
+    from training.config import load_preset
+
+    config = load_preset("expert", task)
+    assert config.expert is not None and config.expert.dagger_episodes > 0 and config.stages
+    assert load_expert(config.expert.name, task).task == task
