@@ -539,7 +539,7 @@ def format_tail_table(task: str, table: Sequence[dict[str, Any]], labels: dict[s
     from training.evaluate import setting_label
 
     labels = labels or {}
-    head = (f"{'policy':<18} {'faults':<6} {'guard':<5} {'tests':>5} {'mean':>8} {'tail':>8} {'share':>5} | "
+    head = (f"{'policy':<18} {'faults':<6} {'guard':<8} {'tests':>5} {'mean':>8} {'tail':>8} {'share':>5} | "
             + " ".join(f"{c:>13}" for c in FAILURE_CLASSES) + f" | {'twin':>4} {'rule moves':>10}")
     lines = [
         (f"failure classes: {task}: tail robots of each class (their part of the mean final D_T/n); "
@@ -552,7 +552,7 @@ def format_tail_table(task: str, table: Sequence[dict[str, Any]], labels: dict[s
         name = Path(labels.get(row["policy"], row["policy"])).name[-18:]
         cells = " ".join(f"{row['robots'][c]:>4d} ({_short(row['mean_held'][c]):>6})" for c in FAILURE_CLASSES)
         lines.append(
-            f"{name:<18} {row['faults']:<6} {setting_label(row['guard']):<5} {row['tests']:>5d} "
+            f"{name:<18} {row['faults']:<6} {setting_label(row['guard']):<8} {row['tests']:>5d} "
             f"{_short(row['mean_final_discrepancy_per_robot']):>8} {row['tail_robots']:>3d}/{row['tests_with_tail']:<4d} "
             f"{row['tail_share_of_mean'] * 100:>4.0f}% | {cells} | {row['with_twin']:>4d} {row['rule_would_move']:>10d}"
         )
