@@ -226,7 +226,7 @@ def _write_readme_table() -> None:
         ratio = [np.mean([c["final_discrepancy_per_robot"] for c in pick("policy", f)]) / max(mean, 1e-9) for f in ("mild", "harsh")]
         settled = [np.mean([c["settled_fraction"] for c in pick("policy", f)]) * 100 for f in EVAL_FAULTS]
         run_alone = sum(c["runaway_robots"] for c in cells if c["policy"] == "policy" and not c["guard"])
-        run_guard = sum(c["runaway_robots"] for c in cells if c["policy"] == "policy" and c["guard"])
+        run_guard = sum(c["runaway_robots"] for c in cells if c["policy"] == "policy" and c["guard"] is True)  # not "fallback"
         large = [c for c in pick("policy", "none", paper_only=False)]
         large_txt = " / ".join(f"{c['final_discrepancy_per_robot']:.3g} ({c['initial_discrepancy_per_robot']:.3g})" for c in large)
         lines.append(
