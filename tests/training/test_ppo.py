@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -131,3 +132,13 @@ def test_the_cli_trains_a_ppo_config_file(tmp_path, capsys):
     assert train_main(["--algo", "ppo", "--config", str(toml), "--out", str(tmp_path / "run"), "--quiet"]) == 0
     assert "PPO updates" in capsys.readouterr().out
     assert torch.load(tmp_path / "run" / "model.pt", weights_only=True)["algo"] == "ppo"
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[2] / "training" / "presets" / "ppo" / "candidates").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_the_committed_ppo_candidates_load_with_the_thesis_curriculum_sizes(path):
+    from training.ppo.config import load_ppo_config_file
+
+    cfg = load_ppo_config_file(path)
+    thesis = load_preset("paper", cfg.task)
+    assert [(s.robots, s.steps_per_episode) for s in cfg.stages] == [(s.robots, s.steps_per_episode) for s in thesis.stages]
