@@ -97,6 +97,40 @@ def test_a_sil_run_on_a_multicast_neighbour_radio_sends_no_packet_off_this_host(
     assert capture.off_host == 0, f"the radio SIL sent {capture.off_host} packets off this host: {dict(capture.ours)}"
 
 
+def test_a_c_firmware_can_sil_with_its_default_radio_sends_no_packet_off_this_host(can_capture, varied_model, used,
+                                                                                   tmp_path):
+    """``swarm-sil --firmware c --link can``: the C stand-ins on the default CAN group, the runtimes on the radio it picks."""
+    from sim_bridge.sil.fitl.c_firmware import CFirmware
+    from tests.support.firmware import built
+
+    built()  # the stand-in robot program (skips without a C compiler)
+    n = 3
+    base = free_port_base(n + 1) + 1  # base: the physics port; base + k: robot k's bus
+    used.ports += [base + k for k in range(0, n + 1)]
+    logs = tmp_path / "logs"
+    config = CFirmware().prepare(SilConfig(task="dispersion", n_robots=n, link="can", steps=15, model=varied_model,
+                                           port_base=base, stop_when_settled=False, firmware="c", work_dir=logs,
+                                           keep_logs=True))
+    radio = config.neighbour_link  # what a run with no --neighbour-link gets: the same call SilRun makes
+    assert radio is not None
+    group, radio_port = radio.split(":[", 1)[1].split("]:")
+    with OffHostCapture(ports=[*range(base, base + n + 1), int(radio_port)], groups=[CAN_UDP_GROUP, group]) as capture:
+        report = run_sil(config)
+        time.sleep(_DRAIN_S)
+    counters = [robot["firmware_counters"] for robot in report.summary["robots"]]
+    heard = [read_jsonl(logs / f"robot{k}.jsonl")[-1]["links"]["neighbour"]["received"] for k in range(1, n + 1)]
+    figures = {"firmware_frames_sent": [c["frames_sent"] for c in counters],
+               "firmware_commands": [c["commands"] for c in counters], "radio_states_received": heard,
+               "off_host_packets": capture.off_host, "loopback_frames_of_the_run": capture.loopback,
+               "outgoing_by_interface_any_process": dict(capture.outgoing)}
+    print(f"\nC firmware CAN SIL, radio {radio}: " + json.dumps(figures))
+    assert report.ok, report.crashed
+    assert min(c["frames_sent"] for c in counters) >= 10 and min(c["commands"] for c in counters) >= 10
+    assert min(heard) > 0, "the runtimes heard each other on the radio"
+    assert capture.loopback > 0, "the capture saw none of the physics port's loopback traffic: it counts nothing"
+    assert capture.off_host == 0, f"the run sent {capture.off_host} packets off this host: {dict(capture.ours)}"
+
+
 @pytest.mark.parametrize("link", ["can", "mavlink"])
 def test_two_sil_runs_started_together_with_defaults_never_exchange_a_frame(link, varied_model, processes, used,
                                                                             tmp_path):

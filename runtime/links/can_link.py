@@ -61,6 +61,7 @@ from runtime.links import can_codec as codec
 from runtime.links.base import Link, LinkBusy, LinkError, MalformedFrame, RejectedFrame
 from runtime.links.can_auth import CanAuthConfig, CanSigner, CanVerifier
 from runtime.links.can_reassembly import Reassembler, SequenceTracker
+from runtime.links.locality import IPV6_MULTICAST_HINT
 from runtime.protocol import CAN_AUTH_WINDOW_S, CAN_REASSEMBLY_TIMEOUT_S, CAN_UDP_GROUP, CAN_UDP_PORT
 from runtime.messages import MAX_ROBOT_ID, Heartbeat, NeighbourState, Record, Role, SensorFrame, WheelCommand
 
@@ -229,7 +230,11 @@ def _describe(exc: BaseException) -> str:
 
 def _open_failure(address: str, target: CanAddress, exc: BaseException) -> LinkError:
     code = _errno_of(exc)
-    if code == errno.ENODEV:
+    if target.interface == "udp_multicast":
+        what = f"cannot join multicast group {target.channel} port {target.kwargs.get('port')}"
+        if code == errno.ENODEV and ":" in (target.channel or ""):
+            what += f"; {IPV6_MULTICAST_HINT}"
+    elif code == errno.ENODEV:
         what = "no such CAN interface"
     elif code == errno.EAFNOSUPPORT:
         what = "this machine has no SocketCAN support"
@@ -237,8 +242,6 @@ def _open_failure(address: str, target: CanAddress, exc: BaseException) -> LinkE
         what = "permission denied"
     elif isinstance(exc, can.CanInterfaceNotImplementedError) or isinstance(exc, ImportError):
         what = f"python-can interface {target.interface!r} is not usable here"
-    elif target.interface == "udp_multicast":
-        what = f"cannot join multicast group {target.channel} port {target.kwargs.get('port')}"
     else:
         what = f"cannot open {target.interface} channel {target.channel!r}"
     return LinkError(f"{address}: {what} (python-can says {_describe(exc)})")

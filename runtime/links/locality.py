@@ -29,10 +29,14 @@ from collections.abc import Iterable
 from runtime.errors import ConfigError
 from runtime.protocol import CAN_UDP_GROUP
 
-__all__ = ["is_local_address", "non_local_addresses", "require_signing"]
+__all__ = ["is_local_address", "non_local_addresses", "require_signing", "IPV6_MULTICAST_HINT"]
 
 log = logging.getLogger(__name__)
 
+#: Why an IPv6 group (the SIL's interface-local defaults) cannot be joined: no interface carries
+#: IPv6 multicast (a container with IPv6 off, a namespace with only lo); the words of the one-line error.
+IPV6_MULTICAST_HINT = ("this machine has no interface for IPv6 multicast (ip -6 route show table local lists "
+                       "none for ff00::/8); enable IPv6, or name another bus (e.g. --link 'can:socketcan:vcan{id}')")
 #: MAVLink address kinds whose host decides locality (UDP and TCP; serial never is local)
 _MAVLINK_UDP_KINDS = ("udpin", "udpout", "udpbcast", "mcast", "tcp", "tcpin")
 

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from typing import Any
 
 from runtime.links.base import LinkBusy, LinkClosedError, LinkError
+from runtime.links.locality import IPV6_MULTICAST_HINT
 from runtime.protocol import MAVLINK_PEER_REPIN_SILENCE_S
 
 __all__ = ["open_udp_socket", "send_datagram", "PeerPin"]
@@ -148,7 +149,8 @@ def _join_group_v6(sock: socket.socket, group: str, port: int, interface: str | 
         sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_JOIN_GROUP,
                         socket.inet_pton(socket.AF_INET6, group) + struct.pack("@I", index))
     except OSError as exc:
-        raise LinkError(f"{name}: cannot join multicast group {group}: {exc.strerror or exc}") from None
+        hint = f"; {IPV6_MULTICAST_HINT}" if exc.errno == errno.ENODEV and not index else ""
+        raise LinkError(f"{name}: cannot join multicast group {group}: {exc.strerror or exc}{hint}") from None
     sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_LOOP, 1)
     sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 1)
     if index:

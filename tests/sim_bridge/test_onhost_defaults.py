@@ -10,6 +10,9 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import ipaddress
+import os
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -113,3 +116,29 @@ def test_a_user_named_lan_group_or_address_is_still_warned_about() -> None:
         require_signing([plan.bridge_address(1)], signed=False, insecure=False, key_option="--signing-key-file")
     everywhere = dataclasses.replace(LinkPlan("mavlink", 14600), listen_host="0.0.0.0")  # swarm-sim --listen 0.0.0.0
     assert not is_local_address(everywhere.bridge_address(1)) and is_local_address(everywhere.runtime_address(1))
+
+
+_OPEN_DEFAULTS = """
+from runtime.links import LinkError, open_link
+from runtime.protocol import sil_firmware_address, sil_radio_address
+for address, role in ((sil_firmware_address("can", 1, "runtime"), "runtime"), (sil_radio_address(45123), "neighbour")):
+    try:
+        open_link(address, robot_id=1, role=role).close()
+        print("OPENED", address)
+    except LinkError as exc:
+        print(exc)
+"""
+
+
+@pytest.mark.slow  # a fresh interpreter in a fresh namespace: ~5 s
+@pytest.mark.skipif(shutil.which("unshare") is None or os.geteuid() != 0,
+                    reason="a network namespace of its own needs unshare(1) and root")
+def test_without_ipv6_multicast_the_defaults_fail_in_one_line_naming_the_way_out() -> None:
+    """A namespace holding only ``lo`` (a container with no network) cannot join the interface-local groups."""
+    proc = subprocess.run(["unshare", "--net", sys.executable, "-c", _OPEN_DEFAULTS], capture_output=True, text=True,
+                          timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
+    lines = [line for line in proc.stdout.splitlines() if line.strip()]
+    assert len(lines) == 2, proc.stdout + proc.stderr
+    for line in lines:
+        assert "cannot join multicast group ff11::" in line and "no interface for IPv6 multicast" in line, line
+        assert "--link 'can:socketcan:vcan{id}'" in line
