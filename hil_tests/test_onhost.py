@@ -18,7 +18,6 @@ import pytest
 
 from runtime.protocol import CAN_UDP_GROUP, SIL_HOST, SIL_PORT_BASE
 from sim_bridge.sil.launcher import SilConfig, free_port_base, run_sil
-from sim_bridge.sil.layout_claim import LayoutClaim
 from sim_bridge.sil.config import link_plan
 from tests.support.capture import OffHostCapture, capture_unavailable
 from tests.support.logs import read_jsonl
@@ -132,19 +131,20 @@ def test_a_c_firmware_can_sil_with_its_default_radio_sends_no_packet_off_this_ho
 
 
 @pytest.mark.parametrize("link", ["can", "mavlink"])
-def test_two_sil_runs_started_together_with_defaults_never_exchange_a_frame(link, varied_model, processes, used,
+def test_two_sil_runs_started_together_on_one_layout_never_exchange_a_frame(link, varied_model, processes, used,
                                                                             tmp_path):
-    from runtime.errors import ConfigError
+    """Two ``swarm-sil`` with every default but one ``--port-base``, started at the same moment.
 
-    plan = link_plan(link, None, 2)
-    try:
-        LayoutClaim(plan, 2).close()
-    except ConfigError as exc:
-        pytest.skip(f"the default layout is held by another process on this machine: {exc}")
-    used.ports += plan.ports(2)
+    Two runs with no ``--port-base`` meet on the default ports (43200 / 14600) exactly like this;
+    the test takes a free base instead because the README chain test (the same suite, maybe at
+    the same time on another worker) runs ``swarm-sil --link can`` on the default layout.
+    """
+    n = 2
+    base = free_port_base(n)
+    used.ports += [base + k for k in range(1, n + 1)]
     argv = [sys.executable, "-c", "from sim_bridge.sil.cli import sil_main; raise SystemExit(sil_main())"]
-    options = ["--robots", "2", "--link", link, "--model", str(varied_model), "--steps", "20", "--lockstep",
-               "--no-settle-stop"]
+    options = ["--robots", str(n), "--link", link, "--model", str(varied_model), "--steps", "20", "--lockstep",
+               "--no-settle-stop", "--port-base", str(base)]
     runs = [processes.start([*argv, *options, "--json", str(tmp_path / f"run{i}.json")], f"run{i}") for i in (0, 1)]
     codes = [run.wait(180) for run in runs]
     outputs = [processes.output(f"run{i}") for i in (0, 1)]
@@ -153,9 +153,17 @@ def test_two_sil_runs_started_together_with_defaults_never_exchange_a_frame(link
     refusal = [line for line in outputs[loser].splitlines() if line.startswith("swarm-sil: error: ")]
     assert len(refusal) == 1 and "--port-base" in refusal[0] and "in use by another run" in refusal[0], outputs[loser]
     report = json.loads((tmp_path / f"run{winner}.json").read_text())
-    print(f"\n{link}, defaults ({SIL_PORT_BASE[link]}): run {winner} ran; run {loser}: {refusal[0]}")
+    print(f"\n{link}, one layout (port base {base}): run {winner} ran; run {loser}: {refusal[0]}")
     assert report["ok"] and report["steps"] == 20 and not report["crashed"], report
     for robot in report["robots"]:  # each robot heard its own runtime only: one process, no duplicate, nothing refused
         assert robot["processes"] == 1 and robot["duplicate_heartbeats"] == 0, robot
         assert robot["rejected"] == 0 and robot["malformed"] == 0 and robot["up_sent"] >= 20, robot
     assert not (tmp_path / f"run{loser}.json").exists()
+
+
+@pytest.mark.parametrize("link", ["can", "mavlink"])
+def test_a_run_with_no_port_base_claims_the_default_layout(link) -> None:
+    """What the side-by-side test shows for one base holds for the defaults: they are the ports claimed."""
+    n = 7
+    assert link_plan(link, None, n).ports(n) == [SIL_PORT_BASE[link] + k for k in range(1, n + 1)]
+    assert SilConfig(link=link, n_robots=n).plan.ports(n) == link_plan(link, None, n).ports(n)
