@@ -12,6 +12,7 @@ import inspect
 import ipaddress
 import os
 import shutil
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -142,3 +143,31 @@ def test_without_ipv6_multicast_the_defaults_fail_in_one_line_naming_the_way_out
     for line in lines:
         assert "cannot join multicast group ff11::" in line and "no interface for IPv6 multicast" in line, line
         assert "--link 'can:socketcan:vcan{id}'" in line
+
+
+def _ethernet(ethertype: int, payload: bytes, vlan: bool = False) -> bytes:
+    tag = struct.pack("!HH", 0x8100, 7) if vlan else b""
+    return bytes(12) + tag + struct.pack("!H", ethertype) + payload
+
+
+def test_the_off_host_capture_attributes_a_frame_to_the_run_by_its_port_or_group() -> None:
+    """The filter of hil_tests/test_onhost.py's count: what it would call the run's (and what not)."""
+    from tests.support.capture import frame_of_run
+
+    def ipv4_udp(dst: str, sport: int, dport: int) -> bytes:
+        header = bytes([0x45, 0, 0, 28, 0, 0, 0, 0, 1, 17, 0, 0]) + bytes(4) + ipaddress.IPv4Address(dst).packed
+        return _ethernet(0x0800, header + struct.pack("!HHHH", sport, dport, 8, 0))
+
+    def ipv6_udp(dst: str, dport: int) -> bytes:
+        header = bytes(4) + struct.pack("!HBB", 8, 17, 1) + bytes(16) + ipaddress.IPv6Address(dst).packed
+        return _ethernet(0x86DD, header + struct.pack("!HHHH", 40000, dport, 8, 0))
+
+    ports, groups = {43201, 43202}, {str(ipaddress.ip_address(CAN_UDP_GROUP))}
+    assert frame_of_run(ipv4_udp("239.74.163.2", 50000, 43201), ports, groups)  # the old default group, our port
+    assert frame_of_run(ipv4_udp("192.0.2.7", 43202, 9), ports, groups)  # from one of our ports to the LAN
+    assert frame_of_run(ipv6_udp(CAN_UDP_GROUP, 1), ports, groups)  # to our group, whatever the port
+    vlan = _ethernet(0x0800, ipv4_udp("10.0.0.1", 1, 43201)[14:], vlan=True)
+    assert frame_of_run(vlan, ports, groups)
+    assert not frame_of_run(ipv4_udp("239.74.163.2", 50000, 21705), ports, groups)  # another process's run
+    assert not frame_of_run(ipv6_udp("ff02::16", 0), ports, groups)  # MLD and the like
+    assert not frame_of_run(_ethernet(0x0806, bytes(28)), ports, groups)  # ARP

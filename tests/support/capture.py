@@ -22,7 +22,7 @@ import threading
 from collections import Counter
 from collections.abc import Iterable
 
-__all__ = ["OffHostCapture", "capture_unavailable"]
+__all__ = ["OffHostCapture", "capture_unavailable", "frame_of_run"]
 
 _ETH_P_ALL = 0x0003
 _PACKET_OUTGOING = 4
@@ -63,6 +63,12 @@ def _ports_and_destination(frame: bytes) -> tuple[tuple[int, int] | None, str | 
     return None, destination
 
 
+def frame_of_run(frame: bytes, ports: set[int], groups: set[str]) -> bool:
+    """Whether an Ethernet ``frame`` is a run's: UDP/TCP with one of ``ports`` at either end, or IP to one of ``groups``."""
+    endpoints, destination = _ports_and_destination(frame)
+    return (endpoints is not None and bool(ports.intersection(endpoints))) or destination in groups
+
+
 class OffHostCapture:
     """Count outgoing frames per interface while the ``with`` block runs (see the module docstring)."""
 
@@ -96,8 +102,7 @@ class OffHostCapture:
                 return
             if kind != _PACKET_OUTGOING:
                 continue
-            ports, destination = _ports_and_destination(frame)
-            mine = (ports is not None and bool(self.ports.intersection(ports))) or destination in self.groups
+            mine = frame_of_run(frame, self.ports, self.groups)
             with self._lock:
                 self.outgoing[interface] += 1
                 self.ours[interface] += int(mine)
