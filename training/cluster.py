@@ -11,6 +11,7 @@ command asks for it (``swarm-sweep``, ``swarm-train --ray``).  Two machines::
 from __future__ import annotations
 
 import logging
+import os
 import socket
 from typing import Any
 
@@ -51,6 +52,9 @@ def connect_ray(address: str | None, *, num_cpus: int | None = None) -> Any:
         raise ConfigError("Ray is not installed; pip install 'swarm-deploy[cluster]' (or pip install ray)") from None
     if ray.is_initialized():
         return ray
+    # Ray reports usage statistics to its vendor over the internet unless told not to; nothing this
+    # project runs may send a packet off the machine unasked.  A user who wants them sets it to 1.
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     if address is not None and address != "auto":
         _check_reachable(address)
     try:
