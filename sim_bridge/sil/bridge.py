@@ -210,6 +210,10 @@ class Bridge:
         """Robots whose firmware runs and whose link is intact at ``tick`` (they send and hear)."""
         return np.asarray(self.sensing.alive, dtype=bool) & ~self.cut(tick)
 
+    def is_live(self, k: int) -> bool:
+        """:meth:`live` of robot ``k`` now (per record heard: no arrays)."""
+        return bool(self.sensing.alive[k]) and not (k in self._cut_at and self._tick >= self._cut_at[k])
+
     def route(self, k: int, state: NeighbourState, now_s: float) -> None:
         """Real time: robot ``k``'s runtime broadcast ``state``; the radio relays it (a live sender only)."""
         if self.config.relay:

@@ -102,9 +102,9 @@ class EmulatedSide:
     def _take(self, k: int, record: Record) -> None:
         bridge = self._bridge
         assert bridge is not None
-        tick = bridge.tick
-        if not bridge.live(tick)[k]:
+        if not bridge.is_live(k):
             return  # a cut cable carries nothing; a failed robot's firmware hears nothing
+        tick = bridge.tick
         r = self.robots[k]
         now = time.monotonic()
         r.hear(now, tick, bridge.started)
