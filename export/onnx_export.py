@@ -34,7 +34,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,20 +43,17 @@ import torch
 from torch import nn
 
 import runtime
-from runtime.cli_args import EXIT_INTERNAL, command, command_parser, setup_logging
+from export.cli import DEFAULT_OPSET  # their home: the command answers --help without torch
 from runtime.contract import CONTRACT_V1, Contract
-from runtime.errors import ConfigError, SwarmError
+from runtime.errors import SwarmError
 from runtime.files import atomic_output, check_output_path
-from runtime.model_integrity import file_sha256, read_seal, seal_model
-from training.model_io import LoadedModel, load_model
+from runtime.model_integrity import seal_model
+from training.model_io import LoadedModel
 
 __all__ = ["PolicyExportWrapper", "export_onnx", "ParityReport", "check_parity", "rollout_windows", "random_windows", "DEFAULT_OPSET"]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_OPSET = 17
-#: what swarm-export writes: an ONNX model, or a folder of C99 sources (export.c99)
-EXPORT_TARGETS = ("onnx", "c99")
 MAX_ABS_DIFF = 1e-5
 ARGMAX_GAP = 1e-4
 
@@ -253,69 +249,8 @@ def check_parity(model: LoadedModel, onnx_path: Path, *, rollout: int = 8000, ra
     )
 
 
-@command("swarm-export")
-def main(argv: list[str] | None = None) -> int:
-    parser = command_parser(
-        "swarm-export", "Export a trained model.pt to a self-describing ONNX policy and check parity with torch.",
-    )
-    parser.add_argument("model", type=Path, help="model.pt written by swarm-train (--target c99 also takes an exported .onnx)")
-    parser.add_argument("-o", "--output", type=Path, default=None,
-                        help="output .onnx, or the folder for --target c99 (default: beside the model)")
-    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset (default {DEFAULT_OPSET})")
-    parser.add_argument("--check", action="store_true", help="only check an existing export against the model (no writing)")
-    parser.add_argument("--windows", type=int, default=12000, help="parity windows (>= 10000 recommended)")
-    parser.add_argument("--signing-key", type=Path, metavar="FILE",
-                        help="the swarm key (as swarm-runtime --signing-key): also sign the model with it")
-    parser.add_argument("--target", choices=EXPORT_TARGETS, default="onnx",
-                        help="onnx: one .onnx file (default); c99: a folder of dependency-free C99 for a "
-                             "microcontroller, built and checked here (docs/c99_export.md)")
-    parser.add_argument("--quantize", choices=("none", "int8"), default="none",
-                        help="--target c99: int8 weights, one scale per output channel (default none: float32)")
-    parser.add_argument("--force", action="store_true",
-                        help="--target c99: write into an output folder that holds other files (they are left alone)")
-    args = parser.parse_args(argv)
-    setup_logging(args, default=logging.WARNING)
-    if args.target == "c99":
-        from export.c99.exporter import c99_main
-
-        return c99_main(args)
-    if args.quantize != "none" or args.force:
-        raise ConfigError("--quantize and --force apply to --target c99 only")
-    if not 7 <= args.opset <= 21:
-        raise ConfigError(f"--opset must be between 7 and 21; got {args.opset}")
-    key = None
-    if args.signing_key is not None:
-        from runtime.keys import load_signing_key
-
-        key = load_signing_key(None, args.signing_key)
-    model = load_model(args.model)
-    from training.partial import partial_note
-
-    if (note := partial_note(model.metrics_summary, args.model)) is not None:
-        log.warning("%s; exporting it all the same", note)
-    out = args.output if args.output is not None else args.model.with_suffix(".onnx")
-    if args.check:
-        if not out.exists():
-            raise ConfigError(f"--check: {out} does not exist; export first")
-    else:
-        check_output_path(out)
-        export_onnx(model, out, opset=args.opset, swarm_key=key)
-        print(f"wrote {out} (opset {args.opset}, task {model.task}, contract {CONTRACT_V1.fingerprint()}"
-              f"{', signed' if key is not None else ''})")
-    data = out.read_bytes()
-    seal = read_seal(data)
-    sealed = "sealed" if seal is not None and seal.digest == seal.covered_sha256 else "NOT sealed"
-    print(f"sha256 {file_sha256(data)}  {out}  ({sealed}; swarm-runtime --model-sha256 takes this digest)")
-    # the rollouts run the network on a few windows at a time: more threads only wait for each other
-    # (26 ms a step instead of 0.6 ms with two threads on a busy 2-core machine), as in swarm-eval
-    torch.set_num_threads(1)
-    rollout = max(1, int(args.windows * 2 / 3))
-    report = check_parity(model, out, rollout=rollout, random=max(1, args.windows - rollout))
-    print(report.text())
-    if not report.ok:
-        print("swarm-export: error: parity check FAILED", file=sys.stderr)
-        return EXIT_INTERNAL
-    return 0
+# the command lives in export.cli (it answers --help without torch); this name stays for old imports
+from export.cli import main  # noqa: E402,F401
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -15,7 +15,7 @@ Run against real robots (the tests that need the twin's ground truth skip, sayin
 
     pytest hil_tests --firmware-link can:socketcan:can0 --robot-ids 3
     pytest hil_tests --firmware-link mavlink:udpout:192.168.1.{id}:14553 --robot-ids 1,2 \\
-        --signing-key-file swarm.key --firmware-test-commands
+        --signing-key swarm.key --firmware-test-commands
 
 ``--firmware-link`` may hold ``{id}`` (one address per robot; ``{id:02d}`` works too).  On
 hardware the runtime under test runs on this machine against the given links; the robots'
@@ -56,7 +56,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="the robots' firmware link (may contain {id}); given, the suite runs against real robots")
     group.addoption("--neighbour-link", default=None, metavar="ADDR", help="the robots' neighbour link (hardware)")
     group.addoption("--robot-ids", default="1", metavar="IDS", help="robot ids on the hardware links, e.g. 1,2,3")
-    group.addoption("--signing-key-file", default=None, metavar="FILE", help="MAVLink signing key of the hardware links")
+    # --signing-key as in every swarm-* command; --signing-key-file is its spelling before 0.2.0 (one more release)
+    group.addoption("--signing-key", "--signing-key-file", dest="signing_key", default=None, metavar="FILE",
+                    help="the swarm key of the hardware links (swarm-keygen makes one)")
     group.addoption("--firmware-test-commands", action="store_true",
                     help="the robots' firmware obeys the bring-up test commands (pause frames, reboot)")
     group.addoption("--no-c-firmware", action="store_true",
@@ -91,7 +93,7 @@ def rig(request: pytest.FixtureRequest) -> Rig:
             return request.getfixturevalue("c_firmware_rig")
         return Rig(hardware=False)
     ids = tuple(int(x) for x in request.config.getoption("--robot-ids").split(","))
-    key = request.config.getoption("--signing-key-file")
+    key = request.config.getoption("signing_key")
     return Rig(True, link, request.config.getoption("--neighbour-link"), ids, Path(key) if key else None,
                test_commands=request.config.getoption("--firmware-test-commands"), name="hardware")
 

@@ -2,7 +2,7 @@
 
 * With signing on, a rogue sending unsigned and forged WheelCommands moves no robot (on the
   twin: a signed real-time bridge, no runtimes; with ``--firmware-link mavlink:...
-  --signing-key-file KEY``, on a real idle robot).  The control (the same rogue without
+  --signing-key KEY``, on a real idle robot).  The control (the same rogue without
   signing does move the robot) is in ``tests/sim_bridge/test_bridge.py``.
 * A keyless rogue listening to a signed swarm's multicast neighbour link replays the
   NeighbourStates it hears to the bridge's ``udpin`` ports: the bridge keeps answering the

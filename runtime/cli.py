@@ -18,7 +18,9 @@ import threading
 from pathlib import Path
 from typing import Any, TextIO
 
-from runtime.cli_args import EXIT_DUPLICATE_ID, EXIT_INTERNAL, command, command_parser, fail, setup_logging
+from runtime.cli_args import (
+    EXIT_DUPLICATE_ID, EXIT_INTERNAL, add_signing_key_option, command, command_parser, fail, setup_logging,
+)
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID
@@ -99,9 +101,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="transport of the default firmware link (default mavlink)")
     p.add_argument("--port-base", type=int, metavar="N", default=None,
                    help="default firmware link port = N + robot id (mavlink %d, can %d)" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
-    p.add_argument("--signing-key", type=Path, metavar="FILE",
-                   help="the swarm key (32 raw bytes or 64 hex digits): MAVLink 2 signing and CAN authentication; "
-                        "sign every frame, refuse unsigned, forged and replayed ones")
+    add_signing_key_option(p, "the swarm key (32 raw bytes or 64 hex digits; swarm-keygen makes one): MAVLink 2 "
+                              "signing and CAN authentication; sign every frame, refuse unsigned, forged and replayed ones")
     p.add_argument("--insecure", action="store_true",
                    help="allow unsigned links on addresses other machines can reach (loud warning)")
     p.add_argument("--model-sha256", metavar="HEX", default=None,

@@ -11,6 +11,7 @@ import pytest
 from export.onnx_export import main as export_main
 from runtime.cli import main as runtime_main
 from runtime.cli_args import EXIT_INTERNAL, EXIT_REFUSED, command, package_version
+from runtime.keygen import main as keygen_main
 from runtime.replay_cli import main as replay_main
 from sim_bridge.sil.cli import sil_main, sim_main
 from training.cli import eval_main, train_main
@@ -23,6 +24,7 @@ COMMANDS = {
     "swarm-sim": sim_main,
     "swarm-sil": sil_main,
     "swarm-replay": replay_main,
+    "swarm-keygen": keygen_main,
 }
 
 
@@ -84,3 +86,72 @@ def test_the_wrapper_maps_refusals_interrupts_and_defects():
     assert body_raising(ConfigError("bad\nvalue"))([]) == 2
     assert body_raising(KeyboardInterrupt())([]) == 130
     assert body_raising(RuntimeError("x"))([]) == 1
+
+
+def _parsed(parser, argv):
+    return parser.parse_args(argv)
+
+
+def test_the_key_option_has_one_spelling_and_its_old_ones_hide():
+    import argparse
+
+    from runtime.cli_args import SIGNING_KEY_ALIASES, SIGNING_KEY_OPTION, add_signing_key_option
+
+    parser = argparse.ArgumentParser()
+    add_signing_key_option(parser, "the swarm key")
+    for option in (SIGNING_KEY_OPTION, *SIGNING_KEY_ALIASES):
+        assert str(parser.parse_args([option, "k.key"]).signing_key) == "k.key"
+    text = parser.format_help()
+    assert SIGNING_KEY_OPTION in text and not any(alias in text for alias in SIGNING_KEY_ALIASES)
+
+
+@pytest.mark.parametrize("prog", ["swarm-runtime", "swarm-sim", "swarm-sil", "swarm-export"])
+def test_every_command_that_signs_says_signing_key(prog, capsys):
+    with pytest.raises(SystemExit):
+        COMMANDS[prog](["--help"])
+    text = capsys.readouterr().out
+    assert "--signing-key FILE" in text and "--signing-key-file" not in text and "--key-file" not in text
+
+
+def test_an_old_spelling_still_reaches_the_key_check(tmp_path, capsys):
+    # swarm-runtime given the old swarm-sim spelling: the key file is checked as --signing-key's
+    assert runtime_main(["--robot-id", "3", "--signing-key-file", str(tmp_path / "none.key")]) == EXIT_REFUSED
+    assert "--signing-key " in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["swarm-train", "--task", "chain", "--out", "OUT", "--max-episodes", "-3"], "--max-episodes"),
+    (["swarm-export", "model.pt", "--windows", "-5"], "--windows"),
+    (["swarm-export", "model.pt", "--windows", "0"], "--windows"),
+    (["swarm-sil", "--robots", "0"], "--robots"),
+    (["swarm-sim", "--task", "chain", "--robots", "-1"], "--robots"),
+    (["swarm-eval", "--model", "rule:chain", "--tests", "0"], "--tests"),
+    (["swarm-eval", "--model", "rule:chain", "--jobs", "0"], "--jobs"),
+    (["swarm-runtime", "--robot-id", "3", "--max-ticks", "0"], "--max-ticks"),
+    (["swarm-train", "--task", "chain", "--out", "OUT", "--workers", "-1"], "--workers"),
+])
+def test_a_count_that_makes_no_sense_is_refused_in_one_line(argv, flag, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    prog, *args = argv
+    assert COMMANDS[prog](args) == EXIT_REFUSED
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"{prog}: error: ") and flag in err, err
+    assert not (tmp_path / "OUT").exists()  # refused before anything was written
+
+
+def test_a_seed_range_that_would_fill_memory_is_refused_before_it_is_built(capsys):
+    assert eval_main(["--model", "rule:chain", "--seeds", "0-1000000000"]) == EXIT_REFUSED
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--seeds" in err and "more than" in err
+
+
+def test_the_count_types_name_what_is_valid():
+    import argparse
+
+    from runtime.cli_args import non_negative_int, positive_float, positive_int
+
+    assert positive_int("7") == 7 and non_negative_int("0") == 0 and positive_float("0.5") == 0.5
+    for kind, bad in ((positive_int, "0"), (positive_int, "x"), (non_negative_int, "-1"),
+                      (positive_float, "nan"), (positive_float, "-2"), (positive_float, "inf")):
+        with pytest.raises(argparse.ArgumentTypeError):
+            kind(bad)

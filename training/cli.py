@@ -8,7 +8,9 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.cli_args import EXIT_INTERRUPTED, command, command_parser, fail, setup_logging
+from runtime.cli_args import (
+    EXIT_INTERRUPTED, command, command_parser, fail, interrupt_exit_code, non_negative_int, positive_int, setup_logging,
+)
 from runtime.errors import ConfigError, SwarmError
 
 log = logging.getLogger("swarm")
@@ -18,7 +20,7 @@ PPO = "ppo"
 ALGOS = ("ddqn", PPO)
 
 
-@command("swarm-train")
+@command("swarm-train", sigterm=True)
 def train_main(argv: list[str] | None = None) -> int:
     parser = command_parser(
         "swarm-train", "Train a swarm policy in the PyBullet twin: the thesis' multi-stage Double DQN (--algo ddqn, "
@@ -43,8 +45,8 @@ def train_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="output folder (metrics.csv, checkpoint, model.pt, plots)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--force", action="store_true", help="overwrite a finished or different run in --out")
-    parser.add_argument("--max-episodes", type=int, default=None, help="stop after this many episodes (checkpointed)")
-    parser.add_argument("--workers", type=int, default=None, metavar="N",
+    parser.add_argument("--max-episodes", type=positive_int, default=None, help="stop after this many episodes (checkpointed)")
+    parser.add_argument("--workers", type=non_negative_int, default=None, metavar="N",
                         help="actor processes that play episodes while this process learns (default 0: one process, "
                              "bit-reproducible); with workers a run is NOT bit-reproducible, and so far it trains WORSE "
                              "(fast presets, seeds 0-2: 4 of 6 dispersion/chain runs left a robot that drives away, 0 "
@@ -103,9 +105,9 @@ def train_main(argv: list[str] | None = None) -> int:
         model = trainer.run(max_episodes=args.max_episodes)
     except SwarmError as exc:
         return fail("swarm-train", str(exc))
-    except KeyboardInterrupt:
-        print(f"swarm-train: interrupted;{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (SLURM, systemd, docker stop): the same clean stop
+        print(f"swarm-train: {_stopped_by(exc)};{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
+        return interrupt_exit_code(exc)
     if model is None:
         again = "" if args.workers is None else f" --workers {args.workers}"
         if args.ray is not None:
@@ -153,9 +155,9 @@ def _train_ppo(args) -> int:
     trainer = PPOTrainer(config, args.out, resume=args.resume, force=args.force, progress=not args.quiet)
     try:
         model = trainer.run(max_episodes=args.max_episodes)
-    except KeyboardInterrupt:
-        print(f"swarm-train: interrupted;{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (SLURM, systemd, docker stop): the same clean stop
+        print(f"swarm-train: {_stopped_by(exc)};{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
+        return interrupt_exit_code(exc)
     if model is None:
         print(f"stopped after --max-episodes;{_partial_model_note(trainer, write=False)} "
               f"continue with: swarm-train --algo ppo --out {args.out} --task {config.task} --resume")
@@ -178,6 +180,10 @@ def _with_expert(config, name: str):
                           "seed (an imitation-only config names its expert in its [expert] table)")
     expert = dataclasses.replace(config.expert, name=name) if config.expert is not None else ExpertConfig(name=name)
     return dataclasses.replace(config, expert=expert)
+
+
+def _stopped_by(exc: BaseException) -> str:
+    return "terminated (SIGTERM)" if interrupt_exit_code(exc) != EXIT_INTERRUPTED else "interrupted"
 
 
 def _partial_model_note(trainer, *, write: bool = True) -> str:
@@ -224,7 +230,7 @@ def _eval_epilog() -> str:
     return EVAL_EPILOG + "\n" + help_section("terms", EPISODE_TERMS)
 
 
-@command("swarm-eval")
+@command("swarm-eval", sigterm=True)
 def eval_main(argv: list[str] | None = None) -> int:
     prog = "swarm-eval"
     parser = command_parser(
@@ -241,7 +247,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="write every cell and every test here")
     parser.add_argument("--figure", type=Path, default=None, help="write the comparison figure (PNG) here")
     parser.add_argument("--robots", default=None, help="sizes, e.g. 3-9, 4,6,8,9 or 3-9,20,50 (default: the paper's)")
-    parser.add_argument("--tests", type=int, default=None, help="tests per size and seed (default: the paper's; 5 elsewhere)")
+    parser.add_argument("--tests", type=positive_int, default=None, help="tests per size and seed (default: the paper's; 5 elsewhere)")
     parser.add_argument("--seeds", default=None, help="run seeds, e.g. 1-5 or 0,3,7 (default 0)")
     parser.add_argument("--seed", type=int, default=None, help="one run seed (same as --seeds S)")
     parser.add_argument("--faults", default="none", help="fault profiles, comma-separated: none, mild, harsh or TOML files")
@@ -250,8 +256,8 @@ def eval_main(argv: list[str] | None = None) -> int:
                              "fallback (the task's rule acts instead of a stop while the guard's condition holds), "
                              "both (off,on), all (off,on,fallback) or a comma list, each its own cells")
     parser.add_argument("--baseline", default="rule", help="rule (the task's rule policy, default), none, or a rule: name")
-    parser.add_argument("--max-steps", type=int, default=None, help="step limit per test (default max(1000, 60 n))")
-    parser.add_argument("--jobs", type=int, default=1, help="processes to spread the tests over (default 1)")
+    parser.add_argument("--max-steps", type=positive_int, default=None, help="step limit per test (default max(1000, 60 n))")
+    parser.add_argument("--jobs", type=positive_int, default=1, help="processes to spread the tests over (default 1)")
     parser.add_argument("--figures", type=Path, default=None, help="folder for top-view figures of the first seed's tests")
     parser.add_argument("--animation", type=Path, default=None, metavar="FILE.gif|mp4",
                         help="write the table's first test (the policy, first fault profile, guard, seed and size, "
@@ -259,7 +265,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tail", type=Path, default=None, metavar="DIR",
                         help="also find the tail: classify every test's stuck or lost robots (training.tail), print the "
                              "failure classes and write DIR/<task>.tail.json and the worst tests of each cell in full")
-    parser.add_argument("--tail-worst", type=int, default=3, metavar="K", help="with --tail: tests per cell written in full (default 3)")
+    parser.add_argument("--tail-worst", type=positive_int, default=3, metavar="K", help="with --tail: tests per cell written in full (default 3)")
     args = parser.parse_args(argv)
     setup_logging(args, default=logging.WARNING)
     try:

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.cli_args import EXIT_INTERNAL, command, command_parser, parse_int_list, setup_logging
+from runtime.cli_args import EXIT_INTERNAL, command, command_parser, parse_int_list, positive_int, setup_logging
 from runtime.errors import ConfigError
 
 PROG = "swarm-sweep"
@@ -46,11 +46,11 @@ def _parser():
     p.add_argument("--seeds", help="training seeds, e.g. 1-5 (default 1-3)")
     p.add_argument("--ray", metavar="ADDRESS", default=None,
                    help="a Ray cluster (HOST:PORT, ray://HOST:PORT or auto); default: a local Ray on this machine")
-    p.add_argument("--cpus", type=int, default=None, metavar="N", help="local Ray: use at most N CPUs (runs at a time)")
+    p.add_argument("--cpus", type=positive_int, default=None, metavar="N", help="local Ray: use at most N CPUs (runs at a time)")
     return p
 
 
-@command(PROG)
+@command(PROG, sigterm=True)
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     setup_logging(args, default=logging.WARNING)

@@ -1,6 +1,6 @@
 /* standin.c -- swarm-fw-standin: the reference firmware as a robot process on Linux (see standin.h).
  *
- *   swarm-fw-standin --robot-id N --link ADDRESS [--key-file FILE] [--physics HOST:PORT]
+ *   swarm-fw-standin --robot-id N --link ADDRESS [--signing-key FILE] [--physics HOST:PORT]
  *                    [--fd] [--test-commands] [--log FILE] [--die-with-parent] [--quiet]
  *
  *   ADDRESS: mavlink:udpin:HOST:PORT (listen, as a robot's radio), mavlink:udpout:HOST:PORT,
@@ -167,14 +167,14 @@ static void load_key(const char *path, uint8_t key[32])
     size_t n, k;
     FILE *f;
     if (stat(path, &st) != 0) {
-        usage_error("--key-file %s: %s", path, strerror(errno));
+        usage_error("--signing-key %s: %s", path, strerror(errno));
     }
     if (st.st_mode & 077) {
-        usage_error("--key-file %s may be read or written by other users; chmod 600 %s", path, path);
+        usage_error("--signing-key %s may be read or written by other users; chmod 600 %s", path, path);
     }
     f = fopen(path, "rb");
     if (f == NULL) {
-        usage_error("--key-file %s: %s", path, strerror(errno));
+        usage_error("--signing-key %s: %s", path, strerror(errno));
     }
     n = fread(buf, 1, sizeof buf, f);
     fclose(f);
@@ -197,7 +197,7 @@ static void load_key(const char *path, uint8_t key[32])
             return;
         }
     }
-    usage_error("--key-file %s must hold 32 raw bytes or 64 hex digits", path);
+    usage_error("--signing-key %s must hold 32 raw bytes or 64 hex digits", path);
 }
 
 typedef struct {
@@ -215,7 +215,7 @@ static options_t parse(int argc, char **argv)
         const char *a = argv[k];
         const char *next = k + 1 < argc ? argv[k + 1] : NULL;
         if (strcmp(a, "--help") == 0 || strcmp(a, "-h") == 0) {
-            printf("usage: %s --robot-id N --link ADDRESS [--key-file FILE] [--physics HOST:PORT] [--fd]\n"
+            printf("usage: %s --robot-id N --link ADDRESS [--signing-key FILE] [--physics HOST:PORT] [--fd]\n"
                    "       [--test-commands] [--log FILE] [--die-with-parent] [--quiet]\n"
                    "The reference swarm firmware as a robot process (docs/firmware.md).\n", PROG);
             exit(0);
@@ -239,7 +239,8 @@ static options_t parse(int argc, char **argv)
             k++;
         } else if (next != NULL && strcmp(a, "--link") == 0) {
             o.link = argv[++k];
-        } else if (next != NULL && strcmp(a, "--key-file") == 0) {
+        } else if (next != NULL && (strcmp(a, "--signing-key") == 0 || strcmp(a, "--key-file") == 0)) {
+            /* --signing-key as in every swarm-* command; --key-file: the spelling before 0.2.0, one more release */
             o.key_file = argv[++k];
         } else if (next != NULL && strcmp(a, "--physics") == 0) {
             o.physics = argv[++k];

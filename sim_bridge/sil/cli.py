@@ -21,7 +21,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from runtime.cli_args import command, command_parser, fail, setup_logging
+from runtime.cli_args import (
+    SIGNING_KEY_OPTION, add_signing_key_option, command, command_parser, fail, positive_int, setup_logging,
+)
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import GUARD_CHOICES
 from runtime.protocol import SIL_HOST, SIL_PORT_BASE
@@ -45,17 +47,16 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
     """The episode and link options swarm-sim and swarm-sil share (swarm-sil has defaults for a demo)."""
     if required:
         p.add_argument("--task", required=True, help="dispersion, square_lattice, aggregation or chain")
-        p.add_argument("--robots", type=int, required=True, metavar="N", help="swarm size")
+        p.add_argument("--robots", type=positive_int, required=True, metavar="N", help="swarm size")
     else:
         p.add_argument("--task", default="dispersion", help="dispersion (default), square_lattice, aggregation or chain")
-        p.add_argument("--robots", type=int, default=7, metavar="N", help="swarm size (default 7)")
+        p.add_argument("--robots", type=positive_int, default=7, metavar="N", help="swarm size (default 7)")
     p.add_argument("--no-settle-stop", action="store_true",
                    help="run all K steps instead of ending when the swarm settles (the evaluation rule)")
     p.add_argument("--cut-link", type=_robot_at_tick, action="append", default=[], metavar="ROBOT@TICK",
                    help="fault injection: the robot's firmware link carries nothing from that tick on")
-    p.add_argument("--signing-key-file", type=Path, metavar="FILE",
-                   help="the swarm key for every link: MAVLink 2 signing or CAN authentication; refuse unsigned, "
-                        "forged, replayed frames")
+    add_signing_key_option(p, "the swarm key for every link (swarm-keygen makes one): MAVLink 2 signing or CAN "
+                              "authentication; refuse unsigned, forged, replayed frames", dest="signing_key_file")
     p.add_argument("--link", default="mavlink", metavar="LINK",
                    help="mavlink (UDP on 127.0.0.1, default), can (one udp_multicast bus per robot on an IPv6 "
                         "interface-local group: this machine only) or a CAN address template with {id}, e.g. "
@@ -65,7 +66,7 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
                         "two runs on one machine need different bases" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
     p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
-    p.add_argument("--steps", type=int, default=200, metavar="K", help="step limit of the episode (default 200)")
+    p.add_argument("--steps", type=positive_int, default=200, metavar="K", help="step limit of the episode (default 200)")
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="record every robot's firmware link for swarm-replay, one file per robot: FILE's name with "
                         ".robotN before its suffix (.tlog MAVLink; .asc, .blf, .log, .csv CAN); docs/record_replay.md")
@@ -184,7 +185,7 @@ def sim_main(argv: list[str] | None = None) -> int:
             listen_host=SIL_HOST if args.listen is None else args.listen,
         )
         require_signing([config.plan.bridge_address(k) for k in range(1, config.n_robots + 1)], signed=key is not None,
-                        insecure=args.insecure, key_option="--signing-key-file")
+                        insecure=args.insecure, key_option=SIGNING_KEY_OPTION)
         if args.tick_log is not None:
             try:
                 tick_file = open(check_output_path(args.tick_log), "w", buffering=1, encoding="utf-8")
@@ -321,7 +322,7 @@ def sil_main(argv: list[str] | None = None) -> int:
             listening = config.plan
             require_signing([listening.bridge_address(k) for k in range(1, config.n_robots + 1)],
                             signed=config.signing_key_file is not None, insecure=args.insecure,
-                            key_option="--signing-key-file")
+                            key_option=SIGNING_KEY_OPTION)
     except SwarmError as exc:
         return fail(prog, str(exc))
     try:
@@ -347,7 +348,7 @@ def sil_main(argv: list[str] | None = None) -> int:
     def on_tick(line: dict[str, Any]) -> None:
         if unsigned_exposed:  # after the preflight: a refused run prints its one line and nothing else
             log.warning("INSECURE: this SIL run's links %s reach other machines and are not signed "
-                        "(give --signing-key-file to sign them)", ", ".join(unsigned_exposed))
+                        "(give %s to sign them)", ", ".join(unsigned_exposed), SIGNING_KEY_OPTION)
             unsigned_exposed.clear()
         if args.verbose:
             print(f"tick {line['tick']:5d}  D_T/n {line['discrepancy_per_robot']:8.3f}  answered {line['answered']}/{line['live']}",

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from runtime.cli_args import EXIT_REFUSED
+from runtime.cli_args import EXIT_REFUSED, SIGNING_KEY_OPTION
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, SwarmError
 from runtime.files import atomic_write_text, check_output_path
@@ -294,7 +294,7 @@ class SilRun:
         if checked.plan.port_base is not None:  # as given, or the layout's default
             argv += ["--port-base", str(checked.plan.port_base)]
         if cfg.signing_key_file is not None:
-            argv += ["--signing-key-file", str(cfg.signing_key_file)]
+            argv += [SIGNING_KEY_OPTION, str(cfg.signing_key_file)]
         else:
             argv.append("--insecure")  # its own SIL layout: swarm-sil warned when it leaves this machine
         if not cfg.stop_when_settled:
@@ -352,7 +352,7 @@ class SilRun:
             # above the bridge's two answer waits, so a runtime never acts before the round is complete
             argv += ["--lockstep", "--lockstep-timeout", str(2.0 * cfg.answer_timeout_s + 1.0)]
         if cfg.signing_key_file is not None:
-            argv += ["--signing-key", str(cfg.signing_key_file)]
+            argv += [SIGNING_KEY_OPTION, str(cfg.signing_key_file)]
         else:
             argv.append("--insecure")  # its own SIL layout: swarm-sil warned when it leaves this machine
         if cfg.neighbour_link is not None:

@@ -16,12 +16,15 @@ these, so their tables mean the same thing.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from runtime.contract import CONTRACT_V1, Contract
-from sim_bridge.world.env import EnvConfig
 from sim_bridge.world.faults import FaultProfile
+
+if TYPE_CHECKING:
+    from sim_bridge.world.env import EnvConfig
 
 __all__ = ["EpisodeMonitor", "evaluation_env_config", "SETTLE_TICKS", "SETTLE_DISTANCE_M"]
 
@@ -34,6 +37,10 @@ CONTACT_TOLERANCE_M = 1e-4
 
 def evaluation_env_config(task: str, n_robots: int, max_steps: int, faults: str | FaultProfile = "none") -> EnvConfig:
     """The evaluation protocol's episode: never ends on collision, completion or divergence."""
+    # the environment (pybullet, the sim extra) is imported here, not above: the episode terms of
+    # every command's --help come from this module, in the robot-only install too
+    from sim_bridge.world.env import EnvConfig
+
     return EnvConfig(
         task=task,
         n_robots=n_robots,

@@ -44,8 +44,6 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
-
 from runtime.contract import CONTRACT_V1, Contract
 from runtime.errors import ConfigError, UnknownNameError
 
@@ -526,6 +524,10 @@ def _fitted_squares(positions: np.ndarray, params: SquareLatticeParams) -> np.nd
     is an upper bound on the exact optimum -- tight once the swarm is near a lattice, loose
     (about 2x at n = 9-10) for random starts, whose best "squares" are not lattice-shaped.
     """
+    # scipy (the sim extra) only here: the glossary imports this module for every command's --help,
+    # the robot-only install included
+    from scipy.optimize import linear_sum_assignment
+
     n = positions.shape[0]
     rows, cols = lattice_shape(n)  # type: ignore[misc]  # validated by the caller
     cells = _lattice_cells(rows, cols)

@@ -65,4 +65,4 @@ def test_swarm_sim_refuses_unsigned_can_buses_on_a_named_lan_group_before_it_ope
     code = sim_main(["--task", "dispersion", "--robots", "3", "--link", lan, "--json", str(tmp_path / "s.json")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "can:udp_multicast:239.74.163.2:43201" in err[0] and "--insecure" in err[0]
-    assert "--signing-key-file" in err[0]
+    assert "--signing-key " in err[0]  # the one spelling of every command

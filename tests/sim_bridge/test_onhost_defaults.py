@@ -114,7 +114,7 @@ def test_a_user_named_lan_group_or_address_is_still_warned_about() -> None:
     plan = link_plan("can:udp_multicast:239.74.163.2:432{id:02d}", n_robots=2)
     assert plan.bridge_address(2) == "can:udp_multicast:239.74.163.2:43202"
     with pytest.raises(ConfigError, match="239.74.163.2:43201 .*reachable from other machines"):
-        require_signing([plan.bridge_address(1)], signed=False, insecure=False, key_option="--signing-key-file")
+        require_signing([plan.bridge_address(1)], signed=False, insecure=False, key_option="--signing-key")
     everywhere = dataclasses.replace(LinkPlan("mavlink", 14600), listen_host="0.0.0.0")  # swarm-sim --listen 0.0.0.0
     assert not is_local_address(everywhere.bridge_address(1)) and is_local_address(everywhere.runtime_address(1))
 

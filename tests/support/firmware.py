@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from runtime.cli_args import SIGNING_KEY_OPTION
 from sim_bridge.sil.fitl.firmware_build import STANDIN, BuildTarget, build, compiler
 
 __all__ = [
@@ -154,7 +155,7 @@ def standin_argv(program: Path, robot_id: int, link: str, *, key_file: Path | No
     """The command line of one stand-in robot (``swarm-fw-standin``; docs/firmware.md)."""
     argv = [str(program), "--robot-id", str(robot_id), "--link", link, "--die-with-parent"]
     if key_file is not None:
-        argv += ["--key-file", str(key_file)]
+        argv += [SIGNING_KEY_OPTION, str(key_file)]
     if physics is not None:
         argv += ["--physics", physics]
     if fd:

@@ -128,13 +128,13 @@ def firmware(rig: Rig, processes: Processes, used: UsedPorts, tmp_path: Path, *,
 
     Twin: a real-time ``swarm-sim`` process with ``n_robots`` (MAVLink; signed when asked),
     running ``steps`` ticks without waiting for runtimes, stopped at the end.  Hardware: the
-    given links (a test that needs signing skips without ``--signing-key-file``).
+    given links (a test that needs signing skips without ``--signing-key``).
     """
     if rig.hardware:
         if signing and rig.signing_key_file is None:
             import pytest
 
-            pytest.skip("this test needs --signing-key-file on real robots")
+            pytest.skip("this test needs --signing-key on real robots")
         yield Firmware(rig, rig.robot_ids, {k: rig.firmware_address(k) for k in rig.robot_ids},
                        signing_key_file=rig.signing_key_file)
         return
@@ -150,7 +150,7 @@ def firmware(rig: Rig, processes: Processes, used: UsedPorts, tmp_path: Path, *,
             "--link", "mavlink", "--port-base", str(base), "--realtime", "--steps", str(steps), "--no-settle-stop",
             "--join-timeout-s", "0", "--json", str(summary), "--tick-log", str(ticks), "--quiet"]
     if key_file is not None:
-        argv += ["--signing-key-file", str(key_file)]
+        argv += ["--signing-key", str(key_file)]
 
     def start_bridge() -> subprocess.Popen:
         ticks.unlink(missing_ok=True)

@@ -32,6 +32,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from runtime.cli_args import SIGNING_KEY_OPTION
 from runtime.errors import ConfigError
 from runtime.protocol import SIL_HOST, interface_local_group, sil_radio_address
 from sim_bridge.sil.config import LinkPlan, SilConfig, free_port_base
@@ -113,4 +114,4 @@ def standin_argv(program: Path, robot_id: int, link: str, physics_port: int, wor
     """``swarm-fw-standin`` for robot ``robot_id`` on ``link``, its physics on the port, its log in ``work_dir``."""
     argv = [str(program), "--robot-id", str(robot_id), "--link", link, "--physics", f"{SIL_HOST}:{physics_port}",
             "--log", str(work_dir / f"firmware{robot_id}.jsonl")]
-    return argv + (["--key-file", str(key_file)] if key_file is not None else [])
+    return argv + ([SIGNING_KEY_OPTION, str(key_file)] if key_file is not None else [])

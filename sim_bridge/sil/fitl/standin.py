@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import tempfile
 
-    from runtime.cli_args import command_parser, fail, setup_logging
+    from runtime.cli_args import SIGNING_KEY_OPTION, add_signing_key_option, command_parser, fail, setup_logging
     from runtime.errors import SwarmError
 
     prog = "python -m sim_bridge.sil.fitl.standin"
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robots", type=int, default=2, metavar="N", help="how many (robot ids 1..N; default 2)")
     p.add_argument("--port-base", type=int, default=None, metavar="P",
                    help="a multiple of 100: robot k listens on 127.0.0.1:P+k, the physics port is P (default: free)")
-    p.add_argument("--signing-key-file", type=Path, default=None, metavar="FILE", help="the swarm key: sign the links")
+    add_signing_key_option(p, "the swarm key: sign the links", dest="signing_key_file")
     p.add_argument("--no-test-commands", action="store_true", help="the firmware ignores the bring-up test commands")
     p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep the processes' logs in DIR")
     args = p.parse_args(argv)
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         return fail(prog, str(exc))
     ids = ",".join(str(k) for k in range(1, args.robots + 1))
-    key = f" --signing-key-file {args.signing_key_file}" if args.signing_key_file else ""
+    key = f" {SIGNING_KEY_OPTION} {args.signing_key_file}" if args.signing_key_file else ""
     tests = "" if args.no_test_commands else " --firmware-test-commands"
     print(f"{args.robots} C firmware robots running (logs {work}); test them with:\n"
           f"  pytest hil_tests --firmware-link '{swarm.firmware_link}' --robot-ids {ids}{key}{tests}", flush=True)
