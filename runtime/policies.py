@@ -62,7 +62,7 @@ def open_policy(spec: str | Path | None, contract: Contract = CONTRACT_V1, *, ta
     ``expected_sha256`` and ``swarm_key``: the integrity checks of a model file or a C export
     (:mod:`runtime.model_integrity`).
     """
-    from runtime.rules import is_rule_spec, load_rule
+    from runtime.rules import is_rule_spec, load_rule, rule_names
 
     if is_rule_spec(spec):
         if expected_sha256 is not None:
@@ -80,7 +80,7 @@ def open_policy(spec: str | Path | None, contract: Contract = CONTRACT_V1, *, ta
 
         return CPolicy(path, contract, expected_sha256=expected_sha256, swarm_key=swarm_key)
     if not path.exists():
-        raise ConfigError(f"--model {spec} does not exist; give {MODEL_FORMS}")
+        raise ConfigError(f"--model {spec} does not exist; give {MODEL_FORMS} (rules: {', '.join(rule_names())})")
     if path.suffix in _FORMATS:
         return _FORMATS[path.suffix](path, contract, task)
     if path.suffix == ".pt":

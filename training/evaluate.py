@@ -327,27 +327,18 @@ def load_policy(spec: str | Path, task: str | None = None) -> tuple[Any, dict[st
     """
     import training.model_io  # noqa: F401  (registers .pt with runtime.policies)
     from runtime.policies import open_policy
-    from runtime.rules import is_rule_spec
     from training.experts import ExpertPolicy, is_expert_spec, load_expert
 
     if is_expert_spec(spec):  # global:<task>, the centralised expert (training.experts): a bar, not deployable
         expert_task = str(spec).partition(":")[2]
         load_expert(str(spec), task or expert_task)  # unknown or another task's: one line
         return ExpertPolicy(expert_task), {"path": str(spec), "task": expert_task, "format": "expert"}
-    if not is_rule_spec(spec) and not Path(spec).exists():
-        raise ConfigError(f"model file {spec} does not exist (or give a rule: {', '.join(_rule_names())})")
     policy = open_policy(spec, task=task)
     info = policy.describe()
     if task is not None and policy.task and policy.task != task:
         what = "rule" if info["format"] == "rule" else "model"
         raise ConfigError(f"{spec} is {'the' if what == 'rule' else 'a'} {policy.task!r} {what}, not {task!r}")
     return policy, info
-
-
-def _rule_names() -> tuple[str, ...]:
-    from runtime.rules import rule_names
-
-    return rule_names()
 
 
 @dataclass(frozen=True)

@@ -46,7 +46,8 @@ def test_a_c_export_acts_as_the_onnx_it_was_exported_from(shipped_c_export):
 def test_what_is_no_model_is_one_line_naming_every_form(tmp_path, monkeypatch):
     with pytest.raises(ConfigError) as missing:
         open_policy(tmp_path / "gone.onnx")
-    assert str(missing.value) == f"--model {tmp_path / 'gone.onnx'} does not exist; give {MODEL_FORMS}"
+    assert str(missing.value).startswith(f"--model {tmp_path / 'gone.onnx'} does not exist; give {MODEL_FORMS} "
+                                         "(rules: rule:aggregation, rule:chain")
     checkpoint = tmp_path / "model.pt"
     checkpoint.write_bytes(b"not opened")
     monkeypatch.setattr(runtime.policies, "_FORMATS", {})  # the robot's package alone: training not imported

@@ -98,7 +98,7 @@ def test_swarm_eval_writes_the_policy_the_rule_and_the_paper_in_one_table_json_a
         (["--model", "rule:square_lattice", "--robots", "7"], "square_lattice cannot use 7 robots"),
         (["--model", "rule:chain", "--guard", "sometimes"], "--guard must be off, on, fallback, both, all or a comma list"),
         (["--model", "rule:chain", "--guard", "on,fallbak"], "got 'on,fallbak'"),
-        (["--model", "no-such.onnx"], "does not exist (or give a rule: rule:aggregation"),
+        (["--model", "no-such.onnx"], "--model no-such.onnx does not exist; give an ONNX file, a C export folder"),
         (["--model", "rule:chain", "--baseline", "rule:chain:x=1"], "unknown rule chain key 'x'"),
     ],
 )
