@@ -130,3 +130,11 @@ def test_scrambling_replaces_the_previous_action_of_the_chosen_rows_only():
     changed = np.any(out != obs, axis=(1, 2))
     assert 0.3 < changed.mean() < 0.5  # half the rows drawn, 4 in 5 of those land on another action
     assert np.all(out[changed][:, :1, prev] == out[changed][:, 1:, prev])  # the same action in every step
+
+
+def test_potential_gamma_one_is_the_plain_change_of_the_discrepancy():
+    config = ShapingConfig(potential_scale=0.01, potential_gamma=1.0)
+    f = shaping_terms(config, 0.9, np.array([500.0, 500.0]), np.array([500.0, 480.0]), _obs(2, 0.5))
+    np.testing.assert_allclose(f, [0.0, 0.2])  # standing still earns nothing; closing 20 earns 0.2
+    with pytest.raises(ConfigError, match="potential_gamma must be in"):
+        ShapingConfig(potential_gamma=1.5)
