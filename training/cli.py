@@ -106,13 +106,13 @@ def train_main(argv: list[str] | None = None) -> int:
     except SwarmError as exc:
         return fail("swarm-train", str(exc))
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (SLURM, systemd, docker stop): the same clean stop
-        print(f"swarm-train: {_stopped_by(exc)};{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
+        print(_interrupted_line(trainer, exc), file=sys.stderr)
         return interrupt_exit_code(exc)
     if model is None:
         again = "" if args.workers is None else f" --workers {args.workers}"
         if args.ray is not None:
             again += " --ray" if args.ray is True else f" --ray {args.ray}"
-        print(f"stopped after --max-episodes;{_partial_model_note(trainer, write=False)} "
+        print(f"stopped after --max-episodes;{_partial_model_note(trainer)} "
               f"continue with: swarm-train --out {args.out} --task {config.task} --resume{again}")
         return 0
     summary = trainer.metrics[-1]
@@ -156,10 +156,10 @@ def _train_ppo(args) -> int:
     try:
         model = trainer.run(max_episodes=args.max_episodes)
     except KeyboardInterrupt as exc:  # Ctrl-C, or SIGTERM (SLURM, systemd, docker stop): the same clean stop
-        print(f"swarm-train: {_stopped_by(exc)};{_partial_model_note(trainer)} continue with --resume", file=sys.stderr)
+        print(_interrupted_line(trainer, exc), file=sys.stderr)
         return interrupt_exit_code(exc)
     if model is None:
-        print(f"stopped after --max-episodes;{_partial_model_note(trainer, write=False)} "
+        print(f"stopped after --max-episodes;{_partial_model_note(trainer)} "
               f"continue with: swarm-train --algo ppo --out {args.out} --task {config.task} --resume")
         return 0
     print(f"model: {model}  ({trainer.episodes_planned} episodes in {len(trainer.metrics)} PPO updates, "
@@ -182,28 +182,40 @@ def _with_expert(config, name: str):
     return dataclasses.replace(config, expert=expert)
 
 
-def _stopped_by(exc: BaseException) -> str:
-    return "terminated (SIGTERM)" if interrupt_exit_code(exc) != EXIT_INTERRUPTED else "interrupted"
+def _interrupted_line(trainer, exc: BaseException) -> str:
+    """What Ctrl-C or SIGTERM left: the files stay as the last checkpoint wrote them.
 
-
-def _partial_model_note(trainer, *, write: bool = True) -> str:
-    """' partial model: PATH (k of N episodes);' for the stop message ('' when there is none).
-
-    ``write``: save the newest weights as the partial model.pt first (an interrupt: the last
-    checkpoint's partial model may be episodes behind, or missing before the first checkpoint).
+    ``model.pt``, ``metrics.csv`` and ``checkpoint.pt`` then agree (k episodes each) and
+    ``--resume`` continues bit-exactly from there; the episodes since that checkpoint are lost
+    (at most ``checkpoint_every_episodes`` - 1 and the one in flight).
     """
+    stopped = "terminated (SIGTERM)" if interrupt_exit_code(exc) != EXIT_INTERRUPTED else "interrupted"
+    if trainer is not None and not (trainer.out_dir / "checkpoint.pt").exists():
+        return f"swarm-train: {stopped}; nothing was checkpointed yet, so there is nothing to resume"
+    return f"swarm-train: {stopped};{_partial_model_note(trainer)} continue with --resume"
+
+
+def _partial_model_note(trainer) -> str:
+    """' partial model: PATH (k of N episodes);' for the stop message ('' when there is none)."""
     if trainer is None:
         return ""
     path = trainer.out_dir / "model.pt"
-    if write and len(trainer.metrics):
-        try:
-            path = trainer.save_model(partial=True)
-        except (OSError, RuntimeError) as exc:  # the interrupt must still end the run cleanly
-            log.warning("could not write the partial model %s: %s", path, exc)
     if not path.exists():
         return ""
-    done = getattr(trainer, "episodes_done", len(trainer.metrics))  # a PPO run's rows are updates, not episodes
+    done = _episodes_in(path)
+    if done is None:
+        done = getattr(trainer, "episodes_done", len(trainer.metrics))  # a PPO run's rows are updates, not episodes
     return f" partial model: {path} ({done} of {trainer.episodes_planned} episodes);"
+
+
+def _episodes_in(path: Path) -> int | None:
+    """``episodes_done`` of a model.pt on disk (what the message must name, not the run's memory)."""
+    try:
+        import torch
+
+        return int(torch.load(path, weights_only=True, map_location="cpu")["episodes_done"])
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError):
+        return None
 
 
 EVAL_EPILOG = """\
@@ -273,7 +285,7 @@ def eval_main(argv: list[str] | None = None) -> int:
         from runtime.files import check_output_path
         from runtime.rules import is_rule_spec, load_rule, rule_names
         from training.evaluate import (
-            EvalConfig, GridConfig, evaluate, evaluate_grid, format_grid_table, grid_figure, load_policy,
+            EvalConfig, GridConfig, InterruptedGrid, evaluate, evaluate_grid, format_grid_table, grid_figure, load_policy,
             parse_guards, parse_robot_range, summarise_cells, write_grid_json,
         )
 
@@ -318,7 +330,11 @@ def eval_main(argv: list[str] | None = None) -> int:
         )
         started = time.monotonic()
         if args.tail is None:
-            results = evaluate_grid(specs, grid, jobs=args.jobs, progress=not args.quiet)
+            try:
+                results = evaluate_grid(specs, grid, jobs=args.jobs, progress=not args.quiet)
+            except InterruptedGrid as stop:
+                return _interrupted_evaluation(prog, stop, task, specs, grid, models, args.json,
+                                               wall_s=time.monotonic() - started)
         else:
             from training.tail import class_table, run_tail, worst_units, write_tail_json, write_worst
 
@@ -357,6 +373,25 @@ def eval_main(argv: list[str] | None = None) -> int:
         print(f"wrote {animation} (n={animated.n}, seed {animated.run_seed}, test 1, faults {animated.faults}: "
               f"D_T/n {animated.initial_discrepancy_per_robot:.2f} -> {animated.final_discrepancy_per_robot:.2f})")
     return 0
+
+
+def _interrupted_evaluation(prog: str, stop, task: str, specs: dict, grid, models: dict, json_path: Path | None,
+                            *, wall_s: float) -> int:
+    """Ctrl-C or SIGTERM during the tests: the table and JSON of the tests that finished, marked partial."""
+    from training.evaluate import format_grid_table, summarise_cells, write_grid_json
+
+    done, planned = len(stop.results), stop.planned
+    stopped = "terminated (SIGTERM)" if interrupt_exit_code(stop.cause) != EXIT_INTERRUPTED else "interrupted"
+    if done:
+        cells = summarise_cells(task, stop.results)
+        print(f"PARTIAL: {done} of {planned} tests finished before the run was {stopped.split()[0]}; "
+              "cells may hold fewer tests than planned")
+        print(format_grid_table(task, cells, baseline="rule" if "rule" in specs else None))
+        if json_path is not None:
+            write_grid_json(json_path, grid, models, cells, stop.results, wall_s=wall_s, interrupted=(done, planned))
+            print(f"wrote {json_path} (partial: {done} of {planned} tests)")
+    print(f"{prog}: {stopped} after {done} of {planned} tests", file=sys.stderr)
+    return interrupt_exit_code(stop.cause)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -473,6 +474,27 @@ def worker_grid() -> GridConfig:
     return _WORKER["grid"]
 
 
+class InterruptedGrid(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM stopped :func:`evaluate_grid`: the tests it finished, in grid order.
+
+    A KeyboardInterrupt, so a caller that does not look still stops as on Ctrl-C; ``cause`` is
+    the original interrupt (``runtime.cli_args.Terminated`` after SIGTERM).
+    """
+
+    def __init__(self, results: list[Any], planned: int, cause: BaseException) -> None:
+        super().__init__(f"interrupted after {len(results)} of {planned} tests")
+        self.results, self.planned, self.cause = results, planned, cause
+
+
+def _init_pool_worker(specs: dict[str, str], task: str, grid: GridConfig) -> None:
+    # Ctrl-C (the terminal's whole process group) and SIGTERM (systemd's whole cgroup) are the
+    # parent's to handle: it keeps what finished and kills the workers, instead of a worker dying
+    # first and the pool breaking under the parent
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    _init_worker(specs, task, grid)
+
+
 def evaluate_grid(
     specs: dict[str, str], grid: GridConfig, *, jobs: int = 1, progress: bool = False,
     unit_fn: Callable[[_Unit], Any] | None = None,
@@ -483,7 +505,8 @@ def evaluate_grid(
     the results are the same, in the same order, whatever ``jobs`` is.  ``unit_fn`` (a
     module-level function of one unit ``(label, faults, guard, seed, n, test)``, run where the
     policies were loaded: :func:`worker_policy`) replaces the plain test run; it returns
-    whatever the caller collects (the tail tool: a test and its failure records).
+    whatever the caller collects (the tail tool: a test and its failure records).  An interrupt
+    raises :class:`InterruptedGrid` with the results finished so far (the workers are killed).
     """
     unit_fn = unit_fn or _run_unit
     units = _grid_units(grid, list(specs))
@@ -505,11 +528,26 @@ def evaluate_grid(
             from concurrent.futures import ProcessPoolExecutor
 
             context = multiprocessing.get_context("fork")
-            with ProcessPoolExecutor(jobs, mp_context=context, initializer=_init_worker, initargs=(specs, grid.task, grid)) as pool:
-                for result in pool.map(unit_fn, units, chunksize=1):
-                    results.append(result)
+            pool = ProcessPoolExecutor(jobs, mp_context=context, initializer=_init_pool_worker,
+                                       initargs=(specs, grid.task, grid))
+            try:
+                # submit + result in order (pool.map's would cancel the queued futures on an interrupt,
+                # which the pool's manager thread then trips over when the workers are killed)
+                futures = [pool.submit(unit_fn, unit) for unit in units]
+                for future in futures:
+                    results.append(future.result())
                     if bar is not None:
                         bar.update(1)
+            except BaseException:
+                # no waiting for the queued tests: stop the workers now; the pool then fails what
+                # was queued (BrokenProcessPool, never read) and its manager thread ends
+                for worker in list((getattr(pool, "_processes", None) or {}).values()):
+                    worker.kill()
+                pool.shutdown(wait=True)
+                raise
+            pool.shutdown()
+    except KeyboardInterrupt as exc:
+        raise InterruptedGrid(results, len(units), exc) from exc
     finally:
         if bar is not None:
             bar.close()
@@ -592,9 +630,11 @@ def format_grid_table(task: str, cells: Sequence[Cell], *, policy: str = "policy
 
 def write_grid_json(
     path: Path, grid: GridConfig, models: dict[str, dict[str, Any]], cells: Sequence[Cell], results: Sequence[TestResult],
-    *, wall_s: float | None = None,
+    *, wall_s: float | None = None, interrupted: tuple[int, int] | None = None,
 ) -> None:
-    payload = {
+    """``interrupted``: (tests finished, tests planned) of a run stopped early; the file then says
+    ``"partial": true`` and both counts (a complete run's file has no such keys)."""
+    payload: dict[str, Any] = {
         "task": grid.task,
         "grid": asdict(grid),
         "models": models,
@@ -604,6 +644,8 @@ def write_grid_json(
         "cells": [_cell_json(c) for c in cells],
         "tests": [_test_json(r) for r in results],
     }
+    if interrupted is not None:
+        payload = {"partial": True, "tests_done": interrupted[0], "tests_planned": interrupted[1], **payload}
     atomic_write_text(path, json.dumps(payload, indent=2))
 
 

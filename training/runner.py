@@ -24,9 +24,10 @@ between leaves the previous pair valid), ``model.pt`` (the deliverable: target w
 contract, metrics summary; ``torch.load(weights_only=True)``), ``training.png`` (thesis Figure 6.3
 style).  Until the last episode, every checkpoint also writes a *partial* ``model.pt`` (the target
 weights of that checkpoint, ``partial: True`` and ``episodes_done``), so a run stopped by
-``--max-episodes``, Ctrl-C or kill -9 still leaves a model that ``swarm-eval`` and ``swarm-export``
-take (on Ctrl-C ``swarm-train`` writes the newest weights there too); the finished run replaces it
-with the complete one (``partial: False``).  Writing it draws no random number, so a seeded run
+``--max-episodes``, Ctrl-C, SIGTERM or kill -9 still leaves a model that ``swarm-eval`` and
+``swarm-export`` take; after any interruption ``model.pt``, ``metrics.csv`` and ``checkpoint.pt``
+say the same episodes (an interrupt writes nothing newer; a resume rewrites the first two from the
+checkpoint).  The finished run replaces it with the complete one (``partial: False``).  Writing it draws no random number, so a seeded run
 stays bit-reproducible.
 
 Resume: ``Trainer(..., resume=True)`` restores learner, replay, generators and metrics
@@ -496,6 +497,11 @@ class Trainer:
         self.metrics = _metrics_from_csv(state["metrics_csv"], self.metrics_type)
         if self.metrics:
             self._wall_offset_s = self.metrics[-1].wall_s
+        # a kill between the checkpoint's own writes (checkpoint.pt, metrics.csv, model.pt) may have
+        # left the other two a checkpoint behind: from the resume on, all three say what it says
+        atomic_write_text(self.out_dir / "metrics.csv", _metrics_csv(self.metrics, self.metrics_type))
+        if not self.finished and self.metrics:
+            self.save_model(partial=True)
         log.info("resumed %s at stage %d episode %d", self.out_dir, self.next_stage + 1, self.next_episode + 1)
 
     @property

@@ -72,7 +72,7 @@ def test_swarm_train_creates_missing_parent_folders(tmp_path, capsys):
     assert f"partial model: {out / 'model.pt'} (1 of 3 episodes)" in stdout
 
 
-def test_ctrl_c_writes_the_newest_weights_as_a_partial_model(tmp_path, capsys, monkeypatch):
+def test_ctrl_c_leaves_the_last_checkpoints_partial_model(tmp_path, capsys, monkeypatch):
     played = []
     original = runner_module.Trainer._run_episode
 
@@ -101,4 +101,4 @@ def test_an_interrupt_before_the_first_episode_leaves_no_model(tmp_path, capsys,
     out = tmp_path / "run"
     assert train_main(["--task", "chain", "--preset", "tiny", "--out", str(out), "-q"]) == EXIT_INTERRUPTED
     assert not (out / "model.pt").exists()
-    assert "interrupted; continue with --resume" in capsys.readouterr().err
+    assert "interrupted; nothing was checkpointed yet, so there is nothing to resume" in capsys.readouterr().err
