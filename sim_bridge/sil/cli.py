@@ -359,8 +359,15 @@ def sil_main(argv: list[str] | None = None) -> int:
         print(f"{prog}: live view at http://{live_view}/", flush=True)
     try:
         report = run_sil(config, json_path=args.json, figure_path=args.figure, on_tick=on_tick, run_hook=hook)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         signum = stopped_by[0] if stopped_by else signal.SIGINT
+        partial = getattr(exc, "report", None)  # SilInterrupted: what the bridge summarised of the ticks run
+        if partial is not None:
+            print(f"PARTIAL: interrupted at tick {runs[0].tick if runs else '?'}; the report covers the ticks run",
+                  flush=True)
+            print(format_report(partial), flush=True)
+            if args.json is not None:
+                print(f"  report: {args.json} (partial)")
         print(f"{prog}: interrupted; every process was stopped", file=sys.stderr)
         return _SIGNAL_EXIT.get(signum, 130)
     except SilError as exc:

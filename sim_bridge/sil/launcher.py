@@ -66,7 +66,7 @@ from sim_bridge.sil.report import (
 )
 from sim_bridge.world.faults import load_fault_profile
 
-__all__ = ["FIRMWARE_CHOICES", "EmulatedFirmware", "SilConfig", "SilError", "SilRun", "firmware_choice", "preflight",
+__all__ = ["FIRMWARE_CHOICES", "EmulatedFirmware", "SilConfig", "SilError", "SilInterrupted", "SilRun", "firmware_choice", "preflight",
            "run_sil", "free_port_base"]
 
 log = logging.getLogger(__name__)
@@ -79,6 +79,14 @@ _SUMMARY_WAIT_S = 30.0
 
 class SilError(SwarmError):
     """The SIL run failed after it started (bridge crashed, wall-clock limit, ...)."""
+
+
+class SilInterrupted(KeyboardInterrupt):
+    """Ctrl-C or SIGTERM stopped a SIL run; ``report`` covers the ticks it ran (None: the bridge wrote nothing)."""
+
+    def __init__(self, report: SilReport | None) -> None:
+        super().__init__("the SIL run was interrupted")
+        self.report = report
 
 
 @dataclass(frozen=True)
@@ -413,8 +421,8 @@ class SilRun:
         ended = False
         while not ended:
             if self._interrupted.is_set():
-                self.stop()
-                raise KeyboardInterrupt
+                self.stop()  # the bridge writes its summary of the ticks run on SIGTERM
+                raise SilInterrupted(self._partial_report())
             for line in self._new_lines():
                 if "tick" in line and line.get("event") == "tick":
                     self._tick = int(line["tick"])
@@ -472,6 +480,14 @@ class SilRun:
         assert self.work_dir is not None
         return any(line.get("event") == "end" for line in read_jsonl(self.work_dir / "ticks.jsonl"))
 
+    def _partial_report(self) -> SilReport | None:
+        """The report of an interrupted run, from what the bridge summarised (None if it wrote nothing)."""
+        try:
+            return self._report()
+        except (SilError, OSError, ValueError, KeyError) as exc:
+            log.warning("no report of the interrupted run: %s", exc)
+            return None
+
     def _report(self) -> SilReport:
         assert self.work_dir is not None and self._bridge is not None
         summary = read_bridge_summary(self.work_dir / "bridge.json")
@@ -510,13 +526,26 @@ def run_sil(
         run_hook(run)
     try:
         with run:
-            report = run.wait(on_tick)
-        if figure_path is not None and report.summary.get("trajectory"):
-            report.figure = str(trajectory_figure(report.summary, figure_path))
-        if json_path is not None:
-            from sim_bridge.sil.summary import jsonable
-
-            atomic_write_text(json_path, json.dumps(jsonable(report.to_dict()), indent=1))
+            try:
+                report = run.wait(on_tick)
+            except SilInterrupted as stop:  # keep what ran: the figure and the JSON, marked partial
+                if stop.report is not None:
+                    _write_outputs(stop.report, json_path, figure_path, interrupted_at_tick=run.tick)
+                raise
+        _write_outputs(report, json_path, figure_path)
         return report
     finally:
         run.cleanup()
+
+
+def _write_outputs(report: SilReport, json_path: str | Path | None, figure_path: str | Path | None, *,
+                   interrupted_at_tick: int | None = None) -> None:
+    if figure_path is not None and report.summary.get("trajectory"):
+        report.figure = str(trajectory_figure(report.summary, figure_path))
+    if json_path is not None:
+        from sim_bridge.sil.summary import jsonable
+
+        payload = report.to_dict()
+        if interrupted_at_tick is not None:  # a complete run's file has no such keys
+            payload = {"partial": True, "interrupted_at_tick": interrupted_at_tick, **payload}
+        atomic_write_text(json_path, json.dumps(jsonable(payload), indent=1))
