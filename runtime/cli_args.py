@@ -11,7 +11,8 @@
   logs to stderr in one format (:func:`setup_logging`);
 * integer lists look like ``3-9``, ``4,6,8`` or ``1-5,20,50`` (:func:`parse_int_list`), at most
   :data:`MAX_LIST_VALUES` values; a count or a size is an argparse ``type`` of
-  :func:`positive_int` / :func:`non_negative_int` / :func:`positive_float`, refused in one line;
+  :func:`positive_int` / :func:`non_negative_int` / :func:`positive_float` /
+  :func:`non_negative_float` (a seed: :func:`non_negative_int`), refused in one line;
 * the swarm key file is ``--signing-key FILE`` in every command (:func:`add_signing_key_option`);
 * SIGTERM (what SLURM, systemd and ``docker stop`` send) ends a long run as Ctrl-C does, exit 143
   (``@command(prog, sigterm=True)``, :class:`Terminated`);
@@ -51,6 +52,7 @@ __all__ = [
     "Terminated",
     "add_signing_key_option",
     "missing_extra_message",
+    "non_negative_float",
     "non_negative_int",
     "positive_float",
     "positive_int",
@@ -281,15 +283,25 @@ def non_negative_int(text: str) -> int:
     return _bounded_int(0, text)
 
 
-def positive_float(text: str) -> float:
-    """argparse ``type`` of a duration or a size: a finite number > 0 (``--timeout-s``)."""
+def _finite_float(text: str, *, zero_ok: bool) -> float:
+    valid = "a finite number >= 0" if zero_ok else "a finite number > 0"
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number > 0; got {text!r}") from None
-    if not math.isfinite(value) or value <= 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0; got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be {valid}; got {text!r}") from None
+    if not math.isfinite(value) or value < 0 or (value == 0 and not zero_ok):
+        raise argparse.ArgumentTypeError(f"must be {valid}; got {text!r}")
     return value
+
+
+def positive_float(text: str) -> float:
+    """argparse ``type`` of a duration or a size: a finite number > 0 (``--timeout-s``)."""
+    return _finite_float(text, zero_ok=False)
+
+
+def non_negative_float(text: str) -> float:
+    """argparse ``type`` of a wait that may be zero (``--join-timeout-s 0``: do not wait)."""
+    return _finite_float(text, zero_ok=True)
 
 
 #: the swarm key's option, one spelling in every command (``swarm-runtime``, ``swarm-sim``,

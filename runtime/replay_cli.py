@@ -19,7 +19,7 @@ import logging
 from pathlib import Path
 from typing import TextIO
 
-from runtime.cli_args import command, command_parser, fail, setup_logging
+from runtime.cli_args import command, command_parser, fail, non_negative_int, setup_logging
 from runtime.errors import ConfigError
 from runtime.guard import parse_guard
 from runtime.messages import MAX_ROBOT_ID, WheelCommand
@@ -65,7 +65,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lockstep-timeout", type=float, default=1.0, metavar="S",
                    help="the recorded runtime's --lockstep-timeout (default 1.0; swarm-sil uses 5.0)")
     p.add_argument("--guard", default="on", metavar="on|off", help="the recorded runtime's safety guard (default on)")
-    p.add_argument("--show", type=int, default=5, metavar="K", help="differences to print per robot (default 5)")
+    p.add_argument("--show", type=non_negative_int, default=5, metavar="K", help="differences to print per robot (default 5)")
     p.add_argument("--log", type=Path, metavar="FILE", help="the replayed runtime's tick log (JSON lines, as --log)")
     return p
 

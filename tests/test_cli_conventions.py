@@ -129,6 +129,13 @@ def test_an_old_spelling_still_reaches_the_key_check(tmp_path, capsys):
     (["swarm-eval", "--model", "rule:chain", "--jobs", "0"], "--jobs"),
     (["swarm-runtime", "--robot-id", "3", "--max-ticks", "0"], "--max-ticks"),
     (["swarm-train", "--task", "chain", "--out", "OUT", "--workers", "-1"], "--workers"),
+    (["swarm-train", "--task", "chain", "--out", "OUT", "--seed", "-1"], "--seed"),
+    (["swarm-eval", "--model", "rule:chain", "--seed", "-1"], "--seed"),
+    (["swarm-sil", "--seed", "-1"], "--seed"),
+    (["swarm-sil", "--timeout-s", "0"], "--timeout-s"),
+    (["swarm-sim", "--task", "chain", "--robots", "3", "--join-timeout-s", "-1"], "--join-timeout-s"),
+    (["swarm-sim", "--task", "chain", "--robots", "3", "--answer-timeout-s", "nan"], "--answer-timeout-s"),
+    (["swarm-replay", "run.tlog", "--task", "chain", "--show", "-1"], "--show"),
 ])
 def test_a_count_that_makes_no_sense_is_refused_in_one_line(argv, flag, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -148,10 +155,12 @@ def test_a_seed_range_that_would_fill_memory_is_refused_before_it_is_built(capsy
 def test_the_count_types_name_what_is_valid():
     import argparse
 
-    from runtime.cli_args import non_negative_int, positive_float, positive_int
+    from runtime.cli_args import non_negative_float, non_negative_int, positive_float, positive_int
 
     assert positive_int("7") == 7 and non_negative_int("0") == 0 and positive_float("0.5") == 0.5
+    assert non_negative_float("0") == 0.0
     for kind, bad in ((positive_int, "0"), (positive_int, "x"), (non_negative_int, "-1"),
-                      (positive_float, "nan"), (positive_float, "-2"), (positive_float, "inf")):
+                      (positive_float, "nan"), (positive_float, "-2"), (positive_float, "inf"),
+                      (positive_float, "0"), (non_negative_float, "-0.1")):
         with pytest.raises(argparse.ArgumentTypeError):
             kind(bad)

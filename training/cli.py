@@ -36,7 +36,7 @@ def train_main(argv: list[str] | None = None) -> int:
                              "its one documented departure, docs/paper_recipe.md), paper-raw (the thesis' recipe as "
                              "printed; does not train in this twin), tiny")
     parser.add_argument("--config", type=Path, help="a TOML file with the shape of the presets (instead of --preset)")
-    parser.add_argument("--seed", type=int, default=None, help="overrides the preset's seed")
+    parser.add_argument("--seed", type=non_negative_int, default=None, help="overrides the preset's seed")
     parser.add_argument("--expert", default=None, metavar="NAME",
                         help="learn from an expert first (DAgger with DQfD's losses), then the preset's RL stages: "
                              "global (the task's centralised expert, which reads the twin's ground truth), rule "
@@ -261,7 +261,7 @@ def eval_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--robots", default=None, help="sizes, e.g. 3-9, 4,6,8,9 or 3-9,20,50 (default: the paper's)")
     parser.add_argument("--tests", type=positive_int, default=None, help="tests per size and seed (default: the paper's; 5 elsewhere)")
     parser.add_argument("--seeds", default=None, help="run seeds, e.g. 1-5 or 0,3,7 (default 0)")
-    parser.add_argument("--seed", type=int, default=None, help="one run seed (same as --seeds S)")
+    parser.add_argument("--seed", type=non_negative_int, default=None, help="one run seed (same as --seeds S)")
     parser.add_argument("--faults", default="none", help="fault profiles, comma-separated: none, mild, harsh or TOML files")
     parser.add_argument("--guard", default="off",
                         help="the runtime's safety guard between policy and wheels: off (default: the policy alone), on, "

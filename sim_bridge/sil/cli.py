@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from runtime.cli_args import (
-    SIGNING_KEY_OPTION, add_signing_key_option, command, command_parser, fail, positive_int, setup_logging,
+    SIGNING_KEY_OPTION, add_signing_key_option, command, command_parser, fail, non_negative_float, non_negative_int,
+    positive_float, positive_int, setup_logging,
 )
 from runtime.errors import ConfigError, SwarmError
 from runtime.guard import GUARD_CHOICES
@@ -65,7 +66,7 @@ def _episode_options(p: argparse.ArgumentParser, *, required: bool) -> None:
                    help="robot k's firmware link uses port P + k (default: mavlink %d, can %d); "
                         "two runs on one machine need different bases" % (SIL_PORT_BASE["mavlink"], SIL_PORT_BASE["can"]))
     p.add_argument("--faults", default="none", metavar="PROFILE", help="none, mild, harsh or a .toml path (default none)")
-    p.add_argument("--seed", type=int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="run seed: the episode is test 0 of swarm-eval --seed S")
     p.add_argument("--steps", type=positive_int, default=200, metavar="K", help="step limit of the episode (default 200)")
     p.add_argument("--record", type=Path, metavar="FILE",
                    help="record every robot's firmware link for swarm-replay, one file per robot: FILE's name with "
@@ -97,9 +98,9 @@ def _ground_station(args: argparse.Namespace) -> tuple[list[str], Any]:
 
 def _common(p: argparse.ArgumentParser) -> None:
     _episode_options(p, required=True)
-    p.add_argument("--answer-timeout-s", type=float, default=2.0, metavar="S",
+    p.add_argument("--answer-timeout-s", type=positive_float, default=2.0, metavar="S",
                    help="lockstep: wait this long for each robot's answers before it holds still (default 2)")
-    p.add_argument("--join-timeout-s", type=float, default=None, metavar="S",
+    p.add_argument("--join-timeout-s", type=non_negative_float, default=None, metavar="S",
                    help="wait this long before tick 0 for every robot to be heard (swarm-sim 60, swarm-sil 120)")
 
 
@@ -286,7 +287,7 @@ def _sil_parser() -> argparse.ArgumentParser:
                    help="emulated (default): the bridge plays every robot's firmware; c: the reference C firmware "
                         "runs for each robot (built from firmware/ with the host C compiler), the twin keeps the "
                         "physics and the radio (real time; on CAN the runtimes get a neighbour link of their own)")
-    p.add_argument("--timeout-s", type=float, default=None, metavar="S", help="wall-clock limit of the whole run")
+    p.add_argument("--timeout-s", type=positive_float, default=None, metavar="S", help="wall-clock limit of the whole run")
     p.add_argument("--logs", type=Path, default=None, metavar="DIR", help="keep every process's logs in DIR")
     from sim_bridge.sil.views import add_view_options
 

@@ -83,13 +83,13 @@ def main(argv: list[str] | None = None) -> int:
     import signal
     import tempfile
 
-    from runtime.cli_args import SIGNING_KEY_OPTION, add_signing_key_option, command_parser, fail, setup_logging
+    from runtime.cli_args import SIGNING_KEY_OPTION, add_signing_key_option, command_parser, fail, positive_int, setup_logging
     from runtime.errors import SwarmError
 
     prog = "python -m sim_bridge.sil.fitl.standin"
     p = command_parser(prog, "Robots running the reference C firmware, their physics the twin's, until Ctrl-C: "
                              "a stand-in for a lab's robots (pytest hil_tests --firmware-link ...).")
-    p.add_argument("--robots", type=int, default=2, metavar="N", help="how many (robot ids 1..N; default 2)")
+    p.add_argument("--robots", type=positive_int, default=2, metavar="N", help="how many (robot ids 1..N; default 2)")
     p.add_argument("--port-base", type=int, default=None, metavar="P",
                    help="a multiple of 100: robot k listens on 127.0.0.1:P+k, the physics port is P (default: free)")
     add_signing_key_option(p, "the swarm key: sign the links", dest="signing_key_file")
