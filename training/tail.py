@@ -58,7 +58,6 @@ actions (``.npz``) and the tail robots' series as JSON::
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -601,12 +600,18 @@ def write_tail_json(path: Path, task: str, grid: Any, models: dict[str, Any], ta
 
 # ---- command line ---------------------------------------------------------------------------------
 def main(argv: list[str] | None = None) -> int:
-    from runtime.cli_args import fail, parse_int_list
+    """``python -m training.tail``: bad input is one line and exit 2 (:func:`runtime.cli_args.command`)."""
+    from runtime.cli_args import command
+
+    return command("python -m training.tail")(_main)(argv)
+
+
+def _main(argv: list[str] | None) -> int:
+    from runtime.cli_args import command_parser, fail, parse_int_list, setup_logging
     from runtime.errors import SwarmError
 
     prog = "python -m training.tail"
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = command_parser(prog, __doc__.split("\n\n")[0], quiet_help="warnings and errors only, no progress bar")
     parser.add_argument("--model", action="append", required=True,
                         help="a model (.onnx, .pt) or rule:<task>; repeat for several tasks")
     parser.add_argument("--seeds", default="100-102", help="run seeds (default 100-102: the validation seeds)")
@@ -618,9 +623,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worst", type=int, default=3, help="tests per cell written in full (default 3)")
     parser.add_argument("--jobs", type=int, default=1)
     parser.add_argument("--out", type=Path, required=True, help="folder: <task>.tail.json and worst/<task>_*.json|npz")
-    parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.WARNING)
+    setup_logging(args, default=logging.WARNING)
     try:
         from training.evaluate import (
             GridConfig,

@@ -178,3 +178,18 @@ def test_in_aggregation_a_robot_that_stopped_short_of_the_cluster_is_a_tail_robo
                          guarded=False, run_seed=1, test=0)
     assert 0.25 > AGGREGATION_TAIL_NEAREST_M
     assert [(t.robot, t.failure) for t in robots] == [(4, "stopped")]
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--model", "rule:chain", "--out", "x", "--guard", "maybe"], "--guard must be off, on, fallback, both, all"),
+        (["--model", "rule:chain", "--out", "x", "--worst", "-1"], "--worst must be >= 0"),
+        (["--model", "no-such.onnx", "--out", "x"], "does not exist"),
+        (["--model", "rule:chain"], "the following arguments are required: --out"),
+    ],
+)
+def test_bad_tail_input_is_one_line_exit_2(argv, says, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("python -m training.tail: error: ") and says in err
