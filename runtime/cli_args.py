@@ -33,6 +33,7 @@ import re
 import signal
 import sys
 import threading
+import tomllib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -101,10 +102,23 @@ def fail(prog: str, message: str, code: int = EXIT_REFUSED) -> int:
 
 
 def package_version() -> str:
-    """The installed swarm-deploy version (pyproject.toml is its one source)."""
+    """The swarm-deploy version: pyproject.toml's, its one source (the firmware's too).
+
+    From a checkout (an editable install, or a tree never installed) pyproject.toml itself is
+    read, so a bumped version shows without reinstalling; an installed wheel has no
+    pyproject.toml beside its packages and answers from its metadata.
+    """
+    source = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    try:
+        with open(source, "rb") as f:
+            project = tomllib.load(f).get("project", {})
+        if project.get("name") == "swarm-deploy":
+            return str(project["version"])
+    except (OSError, tomllib.TOMLDecodeError, KeyError):
+        pass
     try:
         return importlib.metadata.version("swarm-deploy")
-    except importlib.metadata.PackageNotFoundError:  # running from a source tree that was never installed
+    except importlib.metadata.PackageNotFoundError:
         return "unknown (not installed)"
 
 

@@ -83,6 +83,14 @@ def _stale_window() -> int:
     return int(inspect.signature(SequenceTracker).parameters["stale_window"].default)
 
 
+def _release_version() -> str:
+    """pyproject.toml's version: the package's and the firmware's, one number (``--version`` of both)."""
+    import tomllib
+
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        return str(tomllib.load(f)["project"]["version"])
+
+
 def render() -> str:
     from runtime import protocol as P
     from runtime.contract import CONTRACT_V1 as C
@@ -118,6 +126,9 @@ def render() -> str:
         " */",
         "#ifndef SWARM_GENERATED_H",
         "#define SWARM_GENERATED_H",
+        "",
+        "/* ---- release (pyproject.toml: the package and the firmware carry one version) ---- */",
+        f'#define SWARM_FW_VERSION "{_release_version()}"',
         "",
         "/* ---- contract (runtime/contract.py, CONTRACT_V1) ---- */",
         f'#define SWARM_CONTRACT_VERSION "{C.version}"',

@@ -46,7 +46,7 @@
 extern "C" {
 #endif
 
-#define SWARM_FW_VERSION "1.0.0"
+/* SWARM_FW_VERSION: swarm_generated.h (pyproject.toml's version) */
 
 typedef enum {
     SWARM_TRANSPORT_MAVLINK = 0, /* MAVLink 2 */

@@ -9,6 +9,9 @@
 #ifndef SWARM_GENERATED_H
 #define SWARM_GENERATED_H
 
+/* ---- release (pyproject.toml: the package and the firmware carry one version) ---- */
+#define SWARM_FW_VERSION "0.1.0"
+
 /* ---- contract (runtime/contract.py, CONTRACT_V1) ---- */
 #define SWARM_CONTRACT_VERSION "swarm-contract/1"
 #define SWARM_TAU_MS 200

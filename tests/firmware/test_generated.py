@@ -57,3 +57,21 @@ def test_the_makefile_builds_the_sources_the_build_helper_builds():
     assert listed("LIB_SRCS") == firmware_build.LIBRARY_SOURCES
     assert listed("STANDIN_SRCS") == firmware_build.STANDIN_SOURCES
     assert listed("FUZZ_SRCS") == firmware_build.FUZZ_SOURCES
+
+
+def test_the_firmware_and_the_package_carry_one_version(standin_program):
+    import tomllib
+
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        version = tomllib.load(f)["project"]["version"]
+    done = subprocess.run([str(standin_program), "--version"], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0 and done.stdout.strip() == f"swarm-fw-standin {version}"
+
+
+def test_the_stand_in_takes_the_key_as_every_command_does(standin_program, tmp_path):
+    done = subprocess.run([str(standin_program), "--help"], capture_output=True, text=True, timeout=30)
+    assert "--signing-key FILE" in done.stdout and "--key-file" not in done.stdout
+    for option in ("--signing-key", "--key-file"):  # the old spelling still reads the key (one more release)
+        refused = subprocess.run([str(standin_program), "--robot-id", "1", "--link", "mavlink:udpin:127.0.0.1:9",
+                                  option, str(tmp_path / "none.key")], capture_output=True, text=True, timeout=30)
+        assert refused.returncode == 2 and refused.stderr.startswith("swarm-fw-standin: error: --signing-key ")
