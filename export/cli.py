@@ -88,6 +88,9 @@ def main(argv: list[str] | None = None) -> int:
     # (26 ms a step instead of 0.6 ms with two threads on a busy 2-core machine), as in swarm-eval
     torch.set_num_threads(1)
     rollout = max(1, int(args.windows * 2 / 3))
+    if not args.quiet:  # the check is silent for 5-60 s
+        print(f"swarm-export: checking parity with torch over {args.windows} windows "
+              f"({rollout} from twin rollouts) ...", file=sys.stderr, flush=True)
     report = check_parity(model, out, rollout=rollout, random=max(1, args.windows - rollout))
     print(report.text())
     if not report.ok:

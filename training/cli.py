@@ -347,12 +347,14 @@ def eval_main(argv: list[str] | None = None) -> int:
         wall_s = time.monotonic() - started
         cells = summarise_cells(task, results)
         if args.figures is not None:
+            _phase(args, f"top-view figures of seed {seeds[0]}'s tests into {args.figures}")
             args.figures.mkdir(parents=True, exist_ok=True)
             evaluate(policy, EvalConfig(task=task, robots=grid.robots, tests=args.tests, seed=seeds[0], faults=faults[0],
                                         max_steps=args.max_steps), figures_dir=args.figures)
         if args.animation is not None:
             from training.eval_animation import animate_first_test
 
+            _phase(args, f"the animation {args.animation}")
             animation, animated = animate_first_test(policy, grid, args.animation)
     except SwarmError as exc:
         return fail(prog, str(exc))
@@ -373,6 +375,12 @@ def eval_main(argv: list[str] | None = None) -> int:
         print(f"wrote {animation} (n={animated.n}, seed {animated.run_seed}, test 1, faults {animated.faults}: "
               f"D_T/n {animated.initial_discrepancy_per_robot:.2f} -> {animated.final_discrepancy_per_robot:.2f})")
     return 0
+
+
+def _phase(args, what: str) -> None:
+    """One stderr line before a phase that is silent for tens of seconds (not with -q)."""
+    if not args.quiet:
+        print(f"swarm-eval: writing {what} ...", file=sys.stderr, flush=True)
 
 
 def _interrupted_evaluation(prog: str, stop, task: str, specs: dict, grid, models: dict, json_path: Path | None,

@@ -190,3 +190,10 @@ def test_swarm_eval_on_onnx_needs_no_torch_and_matches_the_pt(model_pt, model_on
     a = json.loads(pt_json.read_text())["rows"]
     b = json.loads(onnx_json.read_text())["rows"]
     assert a == b
+
+
+def test_export_says_what_it_is_doing_during_the_parity_check_unless_quiet(model_pt, tmp_path, capsys):
+    assert export_main([str(model_pt), "-o", str(tmp_path / "a.onnx"), "--windows", "30"]) == 0
+    assert "swarm-export: checking parity with torch over 30 windows" in capsys.readouterr().err
+    assert export_main([str(model_pt), "-o", str(tmp_path / "b.onnx"), "--windows", "30", "-q"]) == 0
+    assert "checking parity" not in capsys.readouterr().err
