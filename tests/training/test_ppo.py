@@ -142,3 +142,19 @@ def test_the_committed_ppo_candidates_load_with_the_thesis_curriculum_sizes(path
     cfg = load_ppo_config_file(path)
     thesis = load_preset("paper", cfg.task)
     assert [(s.robots, s.steps_per_episode) for s in cfg.stages] == [(s.robots, s.steps_per_episode) for s in thesis.stages]
+
+
+def test_the_potential_term_is_gamma_phi_next_minus_phi_and_off_by_default():
+    from runtime.contract import CONTRACT_V1
+    from training.ppo.swarms import SwarmSet
+
+    before, after = {"discrepancy": np.array([9.0, 0.0])}, {"discrepancy": np.array([3.0, 0.0])}
+    off = SwarmSet(tiny_ppo_config(0), CONTRACT_V1, 0, np.random.default_rng(0), None)
+    assert np.all(off._shaping(before, after, terminated=False) == 0.0)
+    cfg = tiny_ppo_config(0)
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, potential_coef=2.0))
+    on = SwarmSet(cfg, CONTRACT_V1, 0, np.random.default_rng(0), None)
+    phi = lambda d: -2.0 * np.log1p(d)  # noqa: E731
+    np.testing.assert_allclose(on._shaping(before, after, terminated=False), 0.9 * phi(after["discrepancy"]) - phi(before["discrepancy"]))
+    # a terminal state's potential is 0, so the shaping cannot change which policy is optimal
+    np.testing.assert_allclose(on._shaping(before, after, terminated=True), -phi(before["discrepancy"]))
