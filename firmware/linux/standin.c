@@ -178,12 +178,14 @@ static void load_key(const char *path, uint8_t key[32])
     }
     n = fread(buf, 1, sizeof buf, f);
     fclose(f);
-    while (n > 0 && (buf[n - 1] == '\n' || buf[n - 1] == '\r' || buf[n - 1] == ' ')) {
-        n--; /* a hex key file may end with a newline */
-    }
+    /* 32 bytes are a raw key whatever they hold (as runtime/keys.py reads it): a raw key may end
+       in a byte that looks like whitespace, so only a hex key file is stripped */
     if (n == 32) {
         memcpy(key, buf, 32);
         return;
+    }
+    while (n > 0 && (buf[n - 1] == '\n' || buf[n - 1] == '\r' || buf[n - 1] == ' ' || buf[n - 1] == '\t')) {
+        n--; /* a hex key file may end with a newline */
     }
     if (n == 64) {
         for (k = 0; k < 32; k++) {

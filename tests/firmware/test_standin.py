@@ -151,3 +151,29 @@ def test_a_stand_in_robot_that_powers_down_tells_its_runtime_which_stops_and_exi
     assert runtime.wait(10) == 0, processes.output("runtime")
     events = [line.get("event") for line in read_jsonl(rt_log)]
     assert "firmware_shutdown" in events and events[-1] == "exit"
+
+
+@pytest.mark.parametrize("last_byte", [b"\n", b"\r", b" ", b"A"])
+def test_the_c_firmware_reads_a_raw_key_as_the_runtime_does_whatever_its_last_byte(standin_program, tmp_path, last_byte):
+    """32 bytes are a raw key even when the last looks like whitespace (1 random key in ~85 does):
+    the stand-in once stripped it first and refused keys that swarm-runtime accepts."""
+    import subprocess
+
+    from runtime.keys import load_signing_key
+
+    key = bytes(range(1, 32)) + last_byte
+    key_file = write_key_file(tmp_path / "swarm.key", key)
+    assert load_signing_key(signing_key_file=key_file) == key
+    port = free_udp_port("127.0.0.1")
+    argv = standin_argv(standin_program, ROBOT, f"mavlink:udpin:127.0.0.1:{port}", key_file=key_file)
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        try:
+            _, err = proc.communicate(timeout=1.5)
+        except subprocess.TimeoutExpired:
+            return  # still running: the key was taken
+        pytest.fail(f"the stand-in exited {proc.returncode}: {err.decode().strip()}")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

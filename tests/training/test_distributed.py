@@ -255,7 +255,7 @@ def _one_line_refusal(capsys, argv: list[str], *words: str) -> str:
 
 def test_bad_worker_counts_are_refused_in_one_line_and_too_many_are_warned(tmp_path, capsys):
     out = ["--task", "dispersion", "--preset", "tiny", "--out", str(tmp_path / "x")]
-    _one_line_refusal(capsys, [*out, "--workers", "-1"], "--workers must be >= 0", "-1")
+    _one_line_refusal(capsys, [*out, "--workers", "-1"], "--workers: must be an integer >= 0", "-1")
     _one_line_refusal(capsys, [*out, "--workers", "two"], "--workers", "'two'")
     _one_line_refusal(capsys, [*out, "--workers", "0", "--ray"], "--ray needs actors")
     assert not (tmp_path / "x").exists()
