@@ -41,10 +41,10 @@ link addresses (--firmware-link, --neighbour-link):
   mavlink:udpin:<host>:<port>      MAVLink 2, listen on a port; replies go to the peer heard
                                    e.g. mavlink:udpin:0.0.0.0:14553
   mavlink:udpbcast:<bcast>:<port>  MAVLink 2, UDP broadcast on a subnet
-                                   e.g. mavlink:udpbcast:192.168.1.255:14550
+                                   e.g. mavlink:udpbcast:<subnet broadcast>:14550
   mavlink:mcast:<group>:<port>     MAVLink 2, IP multicast (neighbour radio between runtimes)
                                    e.g. {sil_radio_address(14550)} (this machine only)
-                                   or mavlink:mcast:239.0.0.1:14550 (the subnet: sign it)
+                                   or mavlink:mcast:<IPv4 group>:14550 (the subnet: sign it)
   mavlink:tcp:<host>:<port>        MAVLink 2, TCP client (reconnects), e.g. ArduPilot SITL:
                                    mavlink:tcp:127.0.0.1:5760
   mavlink:tcpin:<host>:<port>      MAVLink 2, TCP server (every client that connects)
@@ -53,7 +53,7 @@ link addresses (--firmware-link, --neighbour-link):
   can:socketcan:<ifname>           CAN on a SocketCAN interface, e.g. can:socketcan:can0
   can:udp_multicast:<group>:<port> CAN frames over UDP multicast between processes (IPv6 [group]:port)
                                    e.g. {sil_firmware_address('can', 3, 'runtime')} (the default for robot 3 with --link can:
-                                   interface-local, this machine only); an IPv4 group (239.74.163.2) reaches the subnet
+                                   interface-local, this machine only); an IPv4 group reaches the subnet
   can:virtual:<channel>            python-can virtual bus (one process only; tests)
                                    e.g. can:virtual:swarm
   memory:<channel>                 in-process channel (one process only; tests and tools)
@@ -68,7 +68,7 @@ examples:
   {PROG} --robot-id 3                                  # SIL, real time, shipped dispersion policy
   {PROG} --robot-id 3 --lockstep --log robot3.jsonl    # SIL, lockstep with the bridge
   {PROG} --robot-id 7 --model chain.onnx --firmware-link mavlink:serial:/dev/ttyAMA0:921600 \\
-      --neighbour-link mavlink:mcast:239.0.0.1:14550 --signing-key swarm.key
+      --neighbour-link mavlink:mcast:<IPv4 group>:14550 --signing-key swarm.key
 
 signing: a link on an address other machines can reach (anything but loopback, memory:,
 can:virtual and IPv6 interface-local groups ff?1::) must be signed (--signing-key) unless
